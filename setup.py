@@ -31,5 +31,5 @@ setup(
         "cu126": ["spconv-cu126>=2.3"],
         "test": ["pytest>=7"],
     },
-    entry_points={"console_scripts": ["bevmae-train=pcdet_bevmae.tools_entry:train_main"]},
+    entry_points={"console_scripts": ["bevmae-train=pcdet_bevmae.engine.train_cli:main"]},
 )

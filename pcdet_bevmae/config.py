@@ -1,0 +1,140 @@
+"""YAML configs with OpenPCDet's semantics.
+
+- `_BASE_CONFIG_` is merged first, at any nesting level; dicts merge recursively, every other value
+  (lists included) replaces the base value wholesale.
+- `_BASE_CONFIG_` paths are tried relative to the including file, then the working directory, then each
+  folder above the including file, so a config runs from the repo root and from `tools/` alike, and stays
+  loadable by OpenPCDet's own `cfg_from_yaml_file` started from the repo root.
+- `--set A.B.C VALUE ...` overrides existing keys with literal values.
+"""
+import ast
+from pathlib import Path
+
+import yaml
+from easydict import EasyDict
+
+
+class ConfigError(ValueError):
+    """A config value is wrong; the message names the key, the value and the fix."""
+
+
+def _resolve_base(base, including_file):
+    base = Path(base)
+    if base.is_absolute():
+        candidates = [base]
+    else:
+        here = Path(including_file).resolve().parent if including_file else Path.cwd()
+        candidates = [here / base, Path.cwd() / base] + [parent / base for parent in here.parents]
+    for candidate in candidates:
+        if candidate.is_file():
+            return candidate
+    raise ConfigError(
+        f"_BASE_CONFIG_ '{base}' (in {including_file}) not found; tried: "
+        + ", ".join(str(c) for c in candidates[:3])
+        + " and the folders above. Give the path relative to the including file or the repo root."
+    )
+
+
+def _load_yaml(path):
+    try:
+        with open(path, "r") as f:
+            content = yaml.safe_load(f)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if content is None:
+        return {}
+    if not isinstance(content, dict):
+        raise ConfigError(f"{path}: a config must be a mapping at the top level, got {type(content).__name__}")
+    return content
+
+
+def merge_new_config(config, new_config, source_file=None):
+    if "_BASE_CONFIG_" in new_config:
+        base_path = _resolve_base(new_config["_BASE_CONFIG_"], source_file)
+        base = EasyDict()
+        merge_new_config(base, _load_yaml(base_path), source_file=base_path)
+        config.update(base)
+
+    for key, val in new_config.items():
+        if not isinstance(val, dict):
+            config[key] = val
+            continue
+        if key not in config or not isinstance(config[key], dict):
+            config[key] = EasyDict()
+        merge_new_config(config[key], val, source_file=source_file)
+    return config
+
+
+def cfg_from_yaml_file(cfg_file, config=None):
+    config = EasyDict() if config is None else config
+    cfg_file = Path(cfg_file)
+    if not cfg_file.is_file():
+        raise ConfigError(f"config file {cfg_file} does not exist")
+    merge_new_config(config, _load_yaml(cfg_file), source_file=cfg_file)
+    return config
+
+
+def _parse_literal(text):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def cfg_from_list(cfg_list, config):
+    """Apply `--set` pairs: dotted keys that must exist, values parsed as Python literals."""
+    if len(cfg_list) % 2 != 0:
+        raise ConfigError(f"--set takes KEY VALUE pairs, got an odd number of items: {cfg_list}")
+    for key, raw in zip(cfg_list[0::2], cfg_list[1::2]):
+        parts = key.split(".")
+        node = config
+        for part in parts[:-1]:
+            if part not in node or not isinstance(node[part], dict):
+                raise ConfigError(f"--set {key}: '{part}' is not a section of the config")
+            node = node[part]
+        leaf = parts[-1]
+        if leaf not in node:
+            raise ConfigError(f"--set {key}: no such key (--set only overrides keys the config already has)")
+        node[leaf] = _coerce(key, _parse_literal(raw), node[leaf])
+    return config
+
+
+def _coerce(key, value, current):
+    if current is None or type(value) is type(current):
+        return value
+    if isinstance(current, dict):
+        if not isinstance(value, str):
+            raise ConfigError(f"--set {key}: expected 'k:v,k:v' for a section, got {value!r}")
+        out = EasyDict(current)
+        for item in value.split(","):
+            k, _, v = item.partition(":")
+            out[k] = _parse_literal(v)
+        return out
+    if isinstance(current, list):
+        items = value if isinstance(value, (list, tuple)) else str(value).split(",")
+        cast = type(current[0]) if current else (lambda x: x)
+        return [cast(_parse_literal(v) if isinstance(v, str) else v) for v in items]
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    raise ConfigError(
+        f"--set {key}: value {value!r} is a {type(value).__name__}, the config holds a {type(current).__name__} "
+        f"({current!r})"
+    )
+
+
+def log_config_to_file(cfg, pre="cfg", logger=None):
+    for key, val in cfg.items():
+        if isinstance(val, dict):
+            logger.info(f"----------- {key} -----------")
+            log_config_to_file(val, pre=f"{pre}.{key}", logger=logger)
+            continue
+        logger.info(f"{pre}.{key}: {val}")
+
+
+def to_plain(obj):
+    """EasyDict / tuples → plain dicts and lists (for YAML dumps and checkpoints)."""
+    if isinstance(obj, dict):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    return obj

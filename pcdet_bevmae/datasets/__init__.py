@@ -1,0 +1,60 @@
+"""Dataset registry (plain dict, as in OpenPCDet) and the pre-training DataLoader."""
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, DistributedSampler
+
+from .dataset import BadSampleError, PretrainDataset, collate_batch
+from .folder import FolderDataset
+from .waymo import WaymoDataset
+
+__all__ = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset}
+
+
+class EpochDistributedSampler(DistributedSampler):
+    """DistributedSampler that yields (epoch, index), so each sample's random draws know the epoch even in
+    persistent workers."""
+
+    def __iter__(self):
+        epoch = self.epoch
+        return ((epoch, index) for index in super().__iter__())
+
+
+def resolve_data_path(data_path, root_dir=None):
+    """Absolute as given; a relative path is tried in the working directory, then under the project root."""
+    path = Path(data_path).expanduser()
+    if path.is_absolute() or path.exists() or root_dir is None:
+        return path
+    candidate = Path(root_dir) / path
+    return candidate if candidate.exists() else path
+
+
+def _worker_init(worker_id, seed):
+    np.random.seed(seed + worker_id)
+    torch.manual_seed(seed + worker_id)
+
+
+def build_dataset(dataset_cfg, class_names, training=True, logger=None, root_dir=None):
+    name = dataset_cfg.DATASET
+    if name not in __all__:
+        raise KeyError(f"DATA_CONFIG.DATASET = {name!r}: pcdet_bevmae reads {sorted(__all__)}")
+    root = resolve_data_path(dataset_cfg.DATA_PATH, root_dir)
+    return __all__[name](dataset_cfg=dataset_cfg, class_names=class_names, training=training, root_path=root,
+                         logger=logger)
+
+
+def build_dataloader(dataset_cfg, class_names, batch_size, dist=False, workers=4, training=True, seed=0,
+                     logger=None, root_dir=None, rank=0, world_size=1, pin_memory=False):
+    dataset = build_dataset(dataset_cfg, class_names, training=training, logger=logger, root_dir=root_dir)
+    dataset.seed = seed
+    sampler = EpochDistributedSampler(dataset, num_replicas=world_size, rank=rank, shuffle=training, seed=seed,
+                                      drop_last=False)
+    loader = DataLoader(
+        dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin_memory,
+        collate_fn=collate_batch, drop_last=False, timeout=0,
+        persistent_workers=workers > 0, prefetch_factor=2 if workers > 0 else None,
+        worker_init_fn=partial(_worker_init, seed=seed),
+    )
+    return dataset, loader, sampler

@@ -1,0 +1,32 @@
+"""Reading scan files, with errors that name the file and what is wrong with it."""
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import BadSampleError
+
+
+def load_scan(path, num_columns):
+    """A float32 [N, num_columns] scan from `.npy` or raw float32 `.bin`."""
+    path = Path(path)
+    try:
+        if path.suffix == ".npy":
+            points = np.load(path, allow_pickle=False)
+        elif path.suffix == ".bin":
+            points = np.fromfile(path, dtype=np.float32)
+            if points.size % num_columns:
+                raise BadSampleError(path, f"{points.size} floats is not a multiple of {num_columns} columns; "
+                                           "set the dataset's feature list to the file's channel count")
+            points = points.reshape(-1, num_columns)
+        else:
+            raise BadSampleError(path, "unknown scan format (expected .npy or .bin)")
+    except BadSampleError:
+        raise
+    except (OSError, ValueError, EOFError) as err:
+        raise BadSampleError(path, f"unreadable ({type(err).__name__}: {err})") from err
+    if points.ndim != 2 or points.shape[1] != num_columns:
+        raise BadSampleError(path, f"shape {points.shape}, expected [N, {num_columns}]; set the dataset's feature "
+                                   "list to the file's channel count")
+    if len(points) == 0:
+        raise BadSampleError(path, "no points")
+    return np.ascontiguousarray(points, dtype=np.float32)

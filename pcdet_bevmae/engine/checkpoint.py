@@ -1,0 +1,256 @@
+"""Saving, finding and loading checkpoints.
+
+A checkpoint holds only tensors and plain Python values, so `torch.load(path, weights_only=True)`
+reads it without running any pickled code.
+"""
+import logging
+import os
+import re
+import uuid
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..version import __version__
+
+_LOG = logging.getLogger(__name__)
+_EPOCH_FILE = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
+LATEST_NAME = "latest_model.pth"
+
+
+class CheckpointError(RuntimeError):
+    def __init__(self, filename, message):
+        super().__init__(f"checkpoint {filename}: {message}")
+        self.filename = filename
+
+
+def _unwrap(model):
+    if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
+        return model.module
+    return model
+
+
+def _plain(obj, where):
+    """A copy of `obj` made of CPU tensors and plain Python values only."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj)
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, dict):
+        out = OrderedDict() if isinstance(obj, OrderedDict) else {}
+        for key, value in obj.items():
+            out[_plain(key, where)] = _plain(value, f"{where}[{key!r}]")
+        # state_dict() keeps per-module versions there; load_state_dict reads them.
+        if hasattr(obj, "_metadata"):
+            out._metadata = _plain(obj._metadata, f"{where}._metadata")
+        return out
+    if isinstance(obj, (list, tuple)):
+        items = (_plain(v, f"{where}[{i}]") for i, v in enumerate(obj))
+        return list(items) if isinstance(obj, list) else tuple(items)
+    raise TypeError(f"{where}: {type(obj).__name__} cannot be stored in a weights-only checkpoint")
+
+
+def checkpoint_state(model, optimizer=None, epoch=None, it=None):
+    return {
+        "epoch": None if epoch is None else int(epoch),
+        "it": None if it is None else int(it),
+        "model_state": _plain(_unwrap(model).state_dict(), "model_state"),
+        "optimizer_state": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"),
+        "version": "pcdet_bevmae+" + __version__,
+    }
+
+
+def save_checkpoint(state, filename):
+    """Write atomically: a crash leaves either the old file or the new one under `filename`."""
+    filename = os.fspath(filename)
+    directory = os.path.dirname(os.path.abspath(filename))
+    os.makedirs(directory, exist_ok=True)
+    tmp = os.path.join(directory, f".{os.path.basename(filename)}.{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, filename)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    try:  # make the rename itself durable
+        dir_fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+
+
+def _epoch_files(ckpt_dir):
+    try:
+        names = os.listdir(ckpt_dir)
+    except FileNotFoundError:
+        return []
+    found = []
+    for name in names:
+        match = _EPOCH_FILE.match(name)
+        path = os.path.join(ckpt_dir, name)
+        if match and os.path.isfile(path):
+            found.append((int(match.group(1)), os.path.getmtime(path), path))
+    return sorted(found, reverse=True)
+
+
+def checkpoint_files(ckpt_dir):
+    """Paths of the checkpoint_epoch_<N>.pth files, newest (highest N, then latest mtime) first."""
+    return [path for _, _, path in _epoch_files(ckpt_dir)]
+
+
+def prune_checkpoints(ckpt_dir, max_keep):
+    """Delete the oldest epoch checkpoints so that max_keep - 1 remain, leaving room for one more."""
+    if max_keep < 1:
+        raise ValueError(f"max_keep must be at least 1, got {max_keep}")
+    removed = checkpoint_files(ckpt_dir)[max_keep - 1:]
+    for path in removed:
+        try:
+            os.remove(path)
+        except FileNotFoundError:
+            pass
+    return removed
+
+
+def _read(filename, map_location):
+    filename = os.fspath(filename)
+    if not os.path.isfile(filename):
+        raise FileNotFoundError(2, "checkpoint not found", filename)
+    try:
+        return torch.load(filename, map_location=map_location, weights_only=True)
+    except Exception as e:
+        raise CheckpointError(filename, f"cannot be read ({type(e).__name__}: {e})") from e
+
+
+def load_checkpoint(filename, map_location="cpu"):
+    state = _read(filename, map_location)
+    if not isinstance(state, dict) or "model_state" not in state:
+        raise CheckpointError(os.fspath(filename), "has no 'model_state' entry")
+    return state
+
+
+def _progress(state):
+    return tuple(v if isinstance(v, int) else -1 for v in (state.get("it"), state.get("epoch")))
+
+
+def find_resume_checkpoint(ckpt_dir, logger=None):
+    """(path, state) of the most advanced checkpoint in `ckpt_dir` that loads, else (None, None).
+
+    The newest readable checkpoint_epoch_<N>.pth competes with latest_model.pth by the `it` (then
+    `epoch`) they store; unreadable files are skipped with a warning.
+    """
+    logger = logger or _LOG
+
+    def try_load(path):
+        try:
+            return load_checkpoint(path)
+        except (CheckpointError, OSError) as e:
+            logger.warning("Skipping checkpoint that does not load: %s", e)
+            return None
+
+    best_path, best = None, None
+    for path in checkpoint_files(ckpt_dir):
+        best = try_load(path)
+        if best is not None:
+            best_path = path
+            break
+    latest_path = os.path.join(ckpt_dir, LATEST_NAME)
+    if os.path.isfile(latest_path):
+        latest = try_load(latest_path)
+        if latest is not None and (best is None or _progress(latest) > _progress(best)):
+            best_path, best = latest_path, latest
+    return best_path, best
+
+
+def load_model_state(model, state_dict, strict=True, logger=None):
+    """Load a full state dict for resuming; returns torch's (missing_keys, unexpected_keys)."""
+    result = _unwrap(model).load_state_dict(state_dict, strict=strict)
+    logger = logger or _LOG
+    for key in result.missing_keys:
+        logger.warning("Missing from checkpoint: %s", key)
+    for key in result.unexpected_keys:
+        logger.warning("Not in model (ignored): %s", key)
+    return result
+
+
+@dataclass
+class LoadReport:
+    loaded: list = field(default_factory=list)
+    missing: list = field(default_factory=list)
+    mismatched: list = field(default_factory=list)  # (key, expected_shape, found_shape)
+    unexpected: list = field(default_factory=list)
+    per_prefix: dict = field(default_factory=dict)  # prefix -> (loaded, total)
+
+
+def _shape(value):
+    return tuple(value.shape) if hasattr(value, "shape") else None
+
+
+def _prefix(key):
+    return key.split(".", 1)[0]
+
+
+def load_pretrained(model, filename, logger=None, strict=False, report_prefixes=None):
+    """Copy the tensors of `filename` whose name and shape match into `model`.
+
+    Per top-level module prefix (all of the model's unless `report_prefixes` is given) logs
+    loaded/total; with strict=True raises ValueError, before changing the model, when a key under
+    those prefixes would not be updated.
+    """
+    logger = logger or _LOG
+    model = _unwrap(model)
+    raw = _read(filename, "cpu")
+    source = raw["model_state"] if isinstance(raw, dict) and "model_state" in raw else raw
+    if not isinstance(source, dict):
+        raise CheckpointError(os.fspath(filename), "holds neither 'model_state' nor a state dict")
+
+    target = model.state_dict()
+    report = LoadReport(unexpected=[k for k in source if k not in target])
+    for key, value in target.items():
+        if key not in source:
+            report.missing.append(key)
+        elif _shape(source[key]) != _shape(value):
+            report.mismatched.append((key, _shape(value), _shape(source[key])))
+        else:
+            report.loaded.append(key)
+
+    prefixes = report_prefixes if report_prefixes is not None else list(dict.fromkeys(map(_prefix, target)))
+    loaded = set(report.loaded)
+    for prefix in prefixes:
+        keys = [k for k in target if _prefix(k) == prefix]
+        report.per_prefix[prefix] = (sum(k in loaded for k in keys), len(keys))
+        (logger.info if keys else logger.warning)("%s: %d/%d", prefix, *report.per_prefix[prefix])
+
+    found = {k: "absent" for k in report.missing}
+    found.update({k: found_shape for k, _, found_shape in report.mismatched})
+    not_updated = [k for k in target if k in found and _prefix(k) in prefixes]
+    for key in target:
+        if key in found:
+            logger.info("Not updated weight %s: expected shape %s, found %s",
+                        key, _shape(target[key]), found[key])
+    if report.unexpected:
+        logger.info("Ignored %d checkpoint keys not in the model: %s",
+                    len(report.unexpected), ", ".join(report.unexpected))
+    if strict and not_updated:
+        lines = [f"  {k}: expected shape {_shape(target[k])}, found {found[k]}" for k in not_updated]
+        header = f"{len(not_updated)} weights not updated from {os.fspath(filename)}:"
+        raise ValueError("\n".join([header] + lines))
+
+    model.load_state_dict({k: source[k] for k in report.loaded}, strict=False)
+    logger.info("==> Done (loaded %d/%d)", len(report.loaded), len(target))
+    return report

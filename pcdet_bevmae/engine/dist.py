@@ -1,0 +1,52 @@
+"""torch.distributed set-up for the `none`, `pytorch` (torchrun) and `slurm` launchers."""
+import os
+import subprocess
+from datetime import timedelta
+
+import torch
+import torch.distributed as dist
+
+
+def _backend():
+    return "nccl" if torch.cuda.is_available() else "gloo"
+
+
+def init_dist_pytorch(local_rank=None, timeout_s=1800):
+    """torchrun sets RANK, LOCAL_RANK, WORLD_SIZE, MASTER_ADDR and MASTER_PORT."""
+    local_rank = int(os.environ.get("LOCAL_RANK", local_rank or 0))
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank % torch.cuda.device_count())
+    dist.init_process_group(backend=_backend(), timeout=timedelta(seconds=timeout_s))
+    return dist.get_world_size(), dist.get_rank(), local_rank
+
+
+def init_dist_slurm(tcp_port, timeout_s=1800):
+    proc_id = int(os.environ["SLURM_PROCID"])
+    ntasks = int(os.environ["SLURM_NTASKS"])
+    node_list = os.environ["SLURM_NODELIST"]
+    first_host = subprocess.getoutput(f"scontrol show hostname {node_list} | head -n1").strip()
+    os.environ.setdefault("MASTER_PORT", str(tcp_port))
+    os.environ.setdefault("MASTER_ADDR", first_host)
+    os.environ["WORLD_SIZE"] = str(ntasks)
+    os.environ["RANK"] = str(proc_id)
+    local_rank = int(os.environ.get("SLURM_LOCALID", proc_id % max(torch.cuda.device_count(), 1)))
+    os.environ["LOCAL_RANK"] = str(local_rank)
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank % torch.cuda.device_count())
+    dist.init_process_group(backend=_backend(), timeout=timedelta(seconds=timeout_s))
+    return dist.get_world_size(), dist.get_rank(), local_rank
+
+
+def init_distributed(launcher, tcp_port=18888, local_rank=None):
+    """Returns (world_size, rank, local_rank); the world size is the real one across all nodes."""
+    if launcher == "none":
+        return 1, 0, 0
+    if launcher == "pytorch":
+        return init_dist_pytorch(local_rank)
+    if launcher == "slurm":
+        return init_dist_slurm(tcp_port)
+    raise ValueError(f"--launcher {launcher!r}: use none, pytorch or slurm")
+
+
+def is_distributed():
+    return dist.is_available() and dist.is_initialized()

@@ -1,0 +1,210 @@
+"""`tools/train.py`: BEV-MAE pre-training with OpenPCDet's command-line flags."""
+import argparse
+import datetime
+import logging
+import os
+import random
+import shutil
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
+from ..schema import validate_config
+from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
+from .dist import init_distributed, is_distributed
+from .optimization import build_optimizer, build_scheduler
+from .trainer import train_model
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description="BEV-MAE pre-training")
+    parser.add_argument("--cfg_file", type=str, required=True, help="pre-training config (yaml)")
+    parser.add_argument("--batch_size", type=int, default=None, help="total batch size over all ranks")
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=4, help="DataLoader workers per rank")
+    parser.add_argument("--extra_tag", type=str, default="default")
+    parser.add_argument("--ckpt", type=str, default=None, help="resume from this checkpoint")
+    parser.add_argument("--pretrained_model", type=str, default=None, help="initialise weights from a checkpoint")
+    parser.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
+    parser.add_argument("--tcp_port", type=int, default=18888)
+    parser.add_argument("--sync_bn", action="store_true", default=False)
+    parser.add_argument("--fix_random_seed", action="store_true", default=False)
+    parser.add_argument("--seed", type=int, default=666, help="base seed of masks and augmentation")
+    parser.add_argument("--ckpt_save_interval", type=int, default=1)
+    parser.add_argument("--local_rank", "--local-rank", dest="local_rank", type=int, default=None)
+    parser.add_argument("--max_ckpt_save_num", type=int, default=30)
+    parser.add_argument("--use_amp", action="store_true", default=False)
+    parser.add_argument("--output_dir", type=str, default=None, help="default: output/<group>/<cfg>/<extra_tag>")
+    parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
+    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
+                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
+    return parser.parse_args(argv)
+
+
+def cfg_group_and_tag(cfg_file):
+    """`cfgs/waymo/x.yaml` → ('waymo', 'x'); the group is the path below the last `cfgs` folder."""
+    path = Path(cfg_file)
+    parts = path.resolve().parent.parts
+    group = Path(*parts[len(parts) - parts[::-1].index("cfgs"):]) if "cfgs" in parts else Path(path.parent.name)
+    return group, path.stem
+
+
+def project_root(cfg_file):
+    """The folder holding the config's `cfgs/` tree (for relative DATA_PATHs); else the working directory."""
+    parts = Path(cfg_file).resolve().parts
+    if "cfgs" in parts:
+        return Path(*parts[:len(parts) - 1 - parts[::-1].index("cfgs")])
+    return Path.cwd()
+
+
+def create_logger(log_file, rank):
+    logger = logging.getLogger("pcdet_bevmae")
+    logger.handlers.clear()
+    logger.propagate = False
+    logger.setLevel(logging.INFO if rank == 0 else logging.ERROR)
+    formatter = logging.Formatter("%(asctime)s  %(levelname)5s  %(message)s")
+    console = logging.StreamHandler(sys.stdout)
+    console.setFormatter(formatter)
+    logger.addHandler(console)
+    if log_file is not None:
+        file_handler = logging.FileHandler(log_file)
+        file_handler.setFormatter(formatter)
+        logger.addHandler(file_handler)
+    return logger
+
+
+def set_random_seed(seed):
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = True
+    torch.backends.cudnn.benchmark = False
+
+
+def refuse_detector_config(cfg, cfg_file):
+    try:
+        import pcdet  # noqa: F401
+    except ImportError:
+        raise SystemExit(
+            f"{cfg_file}: MODEL.NAME {cfg.MODEL.NAME!r} is a detector config. Fine-tuning needs OpenPCDet: install "
+            "it from its source (github.com/open-mmlab/OpenPCDet: `pip install -r requirements.txt && python "
+            "setup.py develop`), then train the detector with OpenPCDet's tools/train.py and "
+            "--pretrained_model <BEV-MAE checkpoint>.")
+    raise SystemExit(f"{cfg_file}: MODEL.NAME {cfg.MODEL.NAME!r} is a detector config; train it with OpenPCDet's "
+                     "tools/train.py --pretrained_model <BEV-MAE checkpoint>")
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        cfg = cfg_from_yaml_file(args.cfg_file)
+        if args.set_cfgs:
+            cfg_from_list(args.set_cfgs, cfg)
+        if cfg.MODEL.NAME != "BEVMAE":
+            refuse_detector_config(cfg, args.cfg_file)
+        validate_config(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"config error in {args.cfg_file}: {err}")
+
+    world_size, rank, local_rank = init_distributed(args.launcher, args.tcp_port, args.local_rank)
+    optim_cfg = cfg.OPTIMIZATION
+    if args.batch_size is None:
+        batch_per_rank = optim_cfg.BATCH_SIZE_PER_GPU
+    else:
+        if args.batch_size % world_size:
+            raise SystemExit(f"--batch_size {args.batch_size} is the total over {world_size} ranks and must be "
+                             f"divisible by it; use a multiple of {world_size}")
+        batch_per_rank = args.batch_size // world_size
+    epochs = args.epochs if args.epochs is not None else optim_cfg.NUM_EPOCHS
+    if args.fix_random_seed:
+        set_random_seed(args.seed + rank)
+
+    group, tag = cfg_group_and_tag(args.cfg_file)
+    output_dir = Path(args.output_dir) if args.output_dir else Path.cwd() / "output" / group / tag / args.extra_tag
+    ckpt_dir = output_dir / "ckpt"
+    if rank == 0:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+    log_file = output_dir / f"train_{datetime.datetime.now():%Y%m%d-%H%M%S}.log" if rank == 0 else None
+    logger = create_logger(log_file, rank)
+    logger.info("**********************Start logging**********************")
+    logger.info(f"world size {world_size}, batch size per rank {batch_per_rank}, epochs {epochs}")
+    for key, val in vars(args).items():
+        logger.info(f"{key:20s} {val}")
+    log_config_to_file(cfg, logger=logger)
+    if rank == 0:
+        shutil.copy(args.cfg_file, output_dir)
+
+    device = torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
+    use_amp = args.use_amp or optim_cfg.get("USE_AMP", False)
+    if use_amp and device.type != "cuda":
+        logger.warning("AMP needs CUDA; training in fp32 on the CPU")
+        use_amp = False
+
+    tb_log = None
+    if rank == 0:
+        from tensorboardX import SummaryWriter
+        tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
+
+    from ..datasets import build_dataloader
+    from ..models import build_network
+
+    dataset, loader, sampler = build_dataloader(
+        cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=batch_per_rank, workers=args.workers, training=True,
+        seed=args.seed, logger=logger, root_dir=project_root(args.cfg_file), rank=rank, world_size=world_size,
+        pin_memory=device.type == "cuda")
+    model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
+    if args.sync_bn and world_size > 1:
+        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+    model.to(device)
+    optimizer = build_optimizer(model, optim_cfg)
+
+    if args.pretrained_model:
+        load_pretrained(model, args.pretrained_model, logger=logger)
+
+    start_epoch, start_iter = 0, 0
+    if args.ckpt:
+        path, state = args.ckpt, load_checkpoint(args.ckpt)
+    else:
+        path, state = find_resume_checkpoint(ckpt_dir, logger=logger)
+    if state is not None:
+        load_model_state(model, state["model_state"], strict=True, logger=logger)
+        if state.get("optimizer_state") is not None:
+            optimizer.load_state_dict(state["optimizer_state"])
+        start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
+        logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
+
+    if world_size > 1:
+        ids = [device.index] if device.type == "cuda" else None
+        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    scheduler, _ = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
+                                last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
+    scaler = torch.amp.GradScaler("cuda", init_scale=optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16)) if use_amp else None
+
+    logger.info(f"**********************Start training {group}/{tag}({args.extra_tag})**********************")
+    epoch_means = train_model(
+        model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, epochs, start_iter, rank,
+        tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
+        max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
+        max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress)
+    if rank == 0:
+        if len(epoch_means) >= 2:
+            first, last = epoch_means[0], epoch_means[-1]
+            logger.info(f"mean loss: first epoch {first:.4f}, last epoch {last:.4f} "
+                        f"({100 * (last - first) / first:+.1f}%)")
+        final = ckpt_dir / f"checkpoint_epoch_{epochs}.pth"
+        logger.info(f"**********************End training; checkpoint: {final}**********************")
+        if tb_log is not None:
+            tb_log.close()
+    if is_distributed():
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return epoch_means
+
+
+if __name__ == "__main__":
+    warnings.filterwarnings("ignore", category=UserWarning, module="spconv")
+    main()

@@ -1,0 +1,140 @@
+"""BEV-guided masking: the `bev_mae_masking` DataProcessor step.
+
+Fine voxels are grouped into BEV cells of `BEV_STRIDE` voxels per side (the encoder's BEV stride, so cells
+line up with its BEV feature map). Per sample, a fixed ratio of the non-empty cells is masked. The step
+writes, for that sample:
+
+| key | dtype, shape | content |
+|---|---|---|
+| voxel_masked | bool [V] | the voxel lies in a masked cell |
+| bev_mask_cells | int32 [M, 2] | (cell_y, cell_x) of the masked cells, ascending by cell_y * W + cell_x |
+| bev_mask_points | float32 [N, 3] | target coordinates of every in-range point of a masked cell |
+| bev_mask_point_cell | int32 [N] | row of `bev_mask_cells` each target point belongs to |
+| bev_mask_density | float32 [M] | density target per masked cell |
+
+All work is O(points + voxels) with one lookup table of BEV-grid size; nothing full-resolution is built.
+"""
+from functools import partial
+
+import numpy as np
+
+from .sample_rng import STREAM_MASK, sample_rng
+
+COORD_TARGETS = ("normalized", "absolute")
+DENSITY_TARGETS = ("occupied_volume", "official", "num_points")
+
+MASK_OUTPUT_KEYS = ("voxel_masked", "bev_mask_cells", "bev_mask_points", "bev_mask_point_cell", "bev_mask_density")
+
+
+def num_cells_to_mask(num_nonempty, ratio):
+    """round(ratio * n) (halves up), keeping one cell visible, and one masked once there are two."""
+    if num_nonempty <= 1:
+        return 0
+    n = int(np.floor(ratio * num_nonempty + 0.5))
+    return int(min(max(n, 1), num_nonempty - 1))
+
+
+def bev_grid(point_cloud_range, voxel_size, stride):
+    """Fine grid (X, Y, Z), cell size (dx, dy) in metres and the BEV cell grid (W, H)."""
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    vsize = np.asarray(voxel_size, dtype=np.float32)
+    grid = np.round((pcr[3:6] - pcr[0:3]) / vsize).astype(np.int64)
+    cells_w = -(-int(grid[0]) // stride)
+    cells_h = -(-int(grid[1]) // stride)
+    cell_size = vsize[:2] * stride
+    return grid, cell_size, cells_w, cells_h
+
+
+def point_voxel_indices(points_xyz, point_cloud_range, voxel_size, grid):
+    """Integer voxel indices (x, y, z) of points, and which of them lie inside the grid.
+
+    Computed in float32 with floor((p - min) / v), the way spconv's voxelizer assigns points.
+    """
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    vsize = np.asarray(voxel_size, dtype=np.float32)
+    idx = np.floor((points_xyz.astype(np.float32) - pcr[:3]) / vsize).astype(np.int64)
+    inside = np.all((idx >= 0) & (idx < grid), axis=1)
+    return idx, inside
+
+
+def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, voxel_size, point_cloud_range,
+                  coord_target="normalized", density_target="occupied_volume"):
+    """The mask and targets of one sample. `voxel_coords` are (z, y, x) indices; `points` [P, >=3]."""
+    grid, cell_size, cells_w, cells_h = bev_grid(point_cloud_range, voxel_size, stride)
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    voxel_coords = np.asarray(voxel_coords).astype(np.int64, copy=False)
+    voxel_cell = (voxel_coords[:, 1] // stride) * cells_w + voxel_coords[:, 2] // stride
+
+    nonempty = np.zeros(cells_w * cells_h, dtype=bool)
+    nonempty[voxel_cell] = True
+    nonempty_cells = np.flatnonzero(nonempty)
+    n_mask = num_cells_to_mask(len(nonempty_cells), ratio)
+    masked_cells = np.sort(nonempty_cells[rng.choice(len(nonempty_cells), n_mask, replace=False)])
+
+    cell_row = np.full(cells_w * cells_h, -1, dtype=np.int64)
+    cell_row[masked_cells] = np.arange(n_mask)
+    voxel_row = cell_row[voxel_cell]
+    voxel_masked = voxel_row >= 0
+
+    idx, inside = point_voxel_indices(points[:, :3], pcr, voxel_size, grid)
+    point_row = np.full(len(points), -1, dtype=np.int64)
+    point_row[inside] = cell_row[(idx[inside, 1] // stride) * cells_w + idx[inside, 0] // stride]
+    in_mask = point_row >= 0
+    gt_xyz = points[in_mask, :3].astype(np.float32)
+    gt_row = point_row[in_mask]
+
+    cell_y = masked_cells // cells_w
+    cell_x = masked_cells % cells_w
+    centre_x = pcr[0] + (cell_x + 0.5) * cell_size[0]
+    centre_y = pcr[1] + (cell_y + 0.5) * cell_size[1]
+    centre_z = (pcr[2] + pcr[5]) / 2
+    offsets = np.stack([gt_xyz[:, 0] - centre_x[gt_row], gt_xyz[:, 1] - centre_y[gt_row],
+                        gt_xyz[:, 2] - centre_z], axis=1)
+    if coord_target == "normalized":
+        offsets = offsets / np.array([cell_size[0], cell_size[1], pcr[5] - pcr[2]], dtype=np.float32)
+    elif coord_target != "absolute":
+        raise ValueError(f"COORD_TARGET {coord_target!r}: use one of {COORD_TARGETS}")
+
+    num_points = np.bincount(gt_row, minlength=n_mask).astype(np.float32)
+    if density_target == "occupied_volume":
+        occupied = np.bincount(voxel_row[voxel_masked], minlength=n_mask).astype(np.float32)
+        density = num_points / np.maximum(occupied, 1)
+    elif density_target == "official":
+        capped = np.bincount(voxel_row[voxel_masked], weights=voxel_num_points[voxel_masked], minlength=n_mask)
+        density = (capped / float(stride * stride)).astype(np.float32)
+    elif density_target == "num_points":
+        density = num_points
+    else:
+        raise ValueError(f"DENSITY_TARGET {density_target!r}: use one of {DENSITY_TARGETS}")
+
+    return {
+        "voxel_masked": voxel_masked,
+        "bev_mask_cells": np.stack([cell_y, cell_x], axis=1).astype(np.int32),
+        "bev_mask_points": offsets.astype(np.float32),
+        "bev_mask_point_cell": gt_row.astype(np.int32),
+        "bev_mask_density": density.astype(np.float32),
+    }
+
+
+def bev_mae_masking(processor, data_dict=None, config=None):
+    """DataProcessor step. Place it after `transform_points_to_voxels`; it never changes grid geometry."""
+    if data_dict is None:
+        from ..schema import validate_masking_step
+        validate_masking_step(config)
+        return partial(bev_mae_masking, processor, config=config)
+
+    if "voxel_coords" not in data_dict:
+        raise KeyError("bev_mae_masking needs voxels: list it after transform_points_to_voxels in DATA_PROCESSOR")
+    if isinstance(data_dict["voxel_coords"], list):
+        raise ValueError("bev_mae_masking does not support DOUBLE_FLIP voxelization; set DOUBLE_FLIP: False")
+    data_dict.update(draw_bev_mask(
+        data_dict["voxel_coords"], data_dict["voxel_num_points"], data_dict["points"],
+        rng=sample_rng(data_dict, STREAM_MASK),
+        ratio=float(config.MASK_RATIO),
+        stride=int(config.get("BEV_STRIDE", 8)),
+        voxel_size=processor.voxel_size,
+        point_cloud_range=processor.point_cloud_range,
+        coord_target=config.get("COORD_TARGET", "normalized"),
+        density_target=config.get("DENSITY_TARGET", "occupied_volume"),
+    ))
+    return data_dict
