@@ -17,7 +17,7 @@ endif
 
 DEMO_DATA ?= data/demo
 DEMO_CFG ?= cfgs/demo/bevmae_demo.yaml
-DEMO_FRAMES ?= 24
+DEMO_FRAMES ?= 48
 
 .PHONY: venv install demo test clean
 

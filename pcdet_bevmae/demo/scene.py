@@ -106,8 +106,7 @@ def cast_scan(dirs, sensor_height, objects, max_range):
         t_hit[:, cols] = np.where(closer, t_in, t_hit[:, cols])
         t_exit[:, cols] = np.where(closer, t_out, t_exit[:, cols])
         hit_id[:, cols] = np.where(closer, k, hit_id[:, cols])
-    missed = t_hit > max_range
-    hit_id[missed] = NO_HIT
+    hit_id[t_hit > max_range] = NO_HIT
     return t_hit, t_exit, hit_id
 
 

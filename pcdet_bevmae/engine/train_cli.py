@@ -185,16 +185,16 @@ def main(argv=None):
     scaler = torch.amp.GradScaler("cuda", init_scale=optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16)) if use_amp else None
 
     logger.info(f"**********************Start training {group}/{tag}({args.extra_tag})**********************")
-    epoch_means = train_model(
+    epoch_means, first_loss = train_model(
         model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, epochs, start_iter, rank,
         tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
         max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
         max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress)
     if rank == 0:
-        if len(epoch_means) >= 2:
+        if epoch_means:
             first, last = epoch_means[0], epoch_means[-1]
-            logger.info(f"mean loss: first epoch {first:.4f}, last epoch {last:.4f} "
-                        f"({100 * (last - first) / first:+.1f}%)")
+            logger.info(f"loss at start {first_loss:.4f}; mean loss of the first epoch {first:.4f}, of the last "
+                        f"{last:.4f} ({100 * (last - first) / first:+.1f}%)")
         final = ckpt_dir / f"checkpoint_epoch_{epochs}.pth"
         logger.info(f"**********************End training; checkpoint: {final}**********************")
         if tb_log is not None:

@@ -116,10 +116,10 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
 def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, total_epochs,
                 start_iter, rank, tb_log, ckpt_dir, logger, ckpt_save_interval=1, max_ckpt_save_num=30,
                 scaler=None, max_bad_fraction=0.1, show_bar=True):
-    """Returns the mean loss of each epoch trained in this call."""
+    """Returns the mean loss of each epoch trained in this call, and the loss of its first iteration."""
     accumulated_iter = start_iter
     bad_monitor = BadSampleMonitor(max_bad_fraction, logger)
-    epoch_means = []
+    epoch_means, first_loss = [], math.nan
     ckpt_dir = Path(ckpt_dir)
     for epoch in range(start_epoch, total_epochs):
         sampler.set_epoch(epoch)
@@ -128,6 +128,8 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
             model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank, tb_log,
             logger, scaler, bad_monitor, show_bar=show_bar)
         bad_monitor.check(epoch)
+        if losses and math.isnan(first_loss):
+            first_loss = losses[0]
         mean = float(np.mean(losses)) if losses else math.nan
         epoch_means.append(mean)
         if rank == 0:
@@ -140,4 +142,4 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
                 path = ckpt_dir / f"checkpoint_epoch_{trained}.pth"
                 save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter), path)
                 logger.info(f"saved {path}")
-    return epoch_means
+    return epoch_means, first_loss
