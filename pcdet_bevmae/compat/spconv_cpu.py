@@ -1,13 +1,23 @@
-"""Let spconv 2.x train on a machine without a GPU.
+"""Make spconv 2.x correct and trainable on CPU tensors.
 
-spconv's backward ops ask torch for the current CUDA stream, which raises when no driver is present.
-The CPU kernels ignore the stream handle, so on a CPU-only machine we hand them 0 instead.
+Three problems of spconv's CPU build, each patched here, once, on import of the package:
+
+1. Backward ops ask torch for the current CUDA stream, which raises when no driver is present. The CPU kernels
+   ignore the stream handle, so without CUDA they are handed 0.
+2. Index generation for strided (non-submanifold) convolutions races when more than one OpenMP thread runs:
+   forward outputs and gradients then change from call to call. spconv's ops run single-threaded on CPU
+   tensors (their GEMMs included); torch's thread count is restored afterwards. The CPU gather / scatter
+   kernels also read tensors as contiguous memory, so a transposed gradient arriving in a backward pass gave
+   wrong results: tensor arguments are made contiguous first.
+3. In eval mode a conv with a bias passes the bias to a fused kernel that only exists on CUDA
+   ("cpu don't support act and bias"). On CPU tensors the bias is added after the conv, as in training.
 """
+import functools
 import importlib
 
 import torch
 
-_PATCHED_MODULES = ("spconv.pytorch.ops", "spconv.pytorch.utils", "spconv.pytorch.hash")
+_STREAM_MODULES = ("spconv.pytorch.ops", "spconv.pytorch.utils", "spconv.pytorch.hash")
 _applied = False
 
 
@@ -15,16 +25,77 @@ def _cpu_stream():
     return 0
 
 
-def apply():
-    """Idempotent; does nothing when CUDA is available."""
-    global _applied
-    if _applied or torch.cuda.is_available():
+def _on_cpu(args, kwargs):
+    for value in (*args, *kwargs.values()):
+        if isinstance(value, torch.Tensor):
+            return not value.is_cuda
+    return True
+
+
+def _contiguous(value):
+    return value.contiguous() if isinstance(value, torch.Tensor) else value
+
+
+def _single_threaded_on_cpu(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if not _on_cpu(args, kwargs):
+            return fn(*args, **kwargs)
+        args = tuple(_contiguous(a) for a in args)
+        kwargs = {k: _contiguous(v) for k, v in kwargs.items()}
+        threads = torch.get_num_threads()
+        if threads == 1:
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(threads)
+    return wrapper
+
+
+def _patch_stream():
+    if torch.cuda.is_available():
         return
-    for name in _PATCHED_MODULES:
+    for name in _STREAM_MODULES:
         try:
             module = importlib.import_module(name)
         except ImportError:
             continue
         if hasattr(module, "get_current_stream"):
             module.get_current_stream = _cpu_stream
+
+
+def _patch_threads(ops):
+    for name in dir(ops):
+        fn = getattr(ops, name)
+        if callable(fn) and getattr(fn, "__module__", None) == ops.__name__ and not isinstance(fn, type):
+            setattr(ops, name, _single_threaded_on_cpu(fn))
+
+
+def _patch_eval_bias(conv_module):
+    base = conv_module.SparseConvolution
+    original = base._conv_forward
+
+    @functools.wraps(original)
+    def conv_forward(self, training, input, weight, bias, *args, **kwargs):
+        if not training and bias is not None and not input.features.is_cuda:
+            training = True
+        return original(self, training, input, weight, bias, *args, **kwargs)
+
+    base._conv_forward = conv_forward
+
+
+def apply():
+    """Idempotent."""
+    global _applied
+    if _applied:
+        return
+    try:
+        from spconv.pytorch import conv, ops
+    except ImportError:
+        return
+    _patch_stream()
+    _patch_threads(ops)
+    _patch_eval_bias(conv)
     _applied = True

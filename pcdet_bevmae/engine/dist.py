@@ -50,3 +50,12 @@ def init_distributed(launcher, tcp_port=18888, local_rank=None):
 
 def is_distributed():
     return dist.is_available() and dist.is_initialized()
+
+
+def max_parameter_spread(model):
+    """Largest difference of any parameter element between ranks (0.0 when replicas are in sync)."""
+    flat = torch.cat([p.detach().reshape(-1).float() for p in model.parameters()])
+    high, low = flat.clone(), flat.clone()
+    dist.all_reduce(high, op=dist.ReduceOp.MAX)
+    dist.all_reduce(low, op=dist.ReduceOp.MIN)
+    return float((high - low).max())

@@ -112,7 +112,7 @@ class StepDecay:
         for decay_epoch in self.decay_epochs:
             if epoch >= decay_epoch:
                 factor *= self.decay
-        return self.lr * max(factor, self.lr_clip / self.lr)
+        return max(self.lr * factor, self.lr_clip) if self.lr > 0 else 0.0
 
     def step(self, it, epoch=None):
         lr = self.values(it)

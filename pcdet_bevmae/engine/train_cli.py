@@ -15,8 +15,9 @@ import torch
 from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
 from ..schema import validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
-from .dist import init_distributed, is_distributed
+from .dist import init_distributed, is_distributed, max_parameter_spread
 from .optimization import build_optimizer, build_scheduler
+from .sync_bn import convert_sync_batchnorm
 from .trainer import train_model
 
 
@@ -94,8 +95,16 @@ def refuse_detector_config(cfg, cfg_file):
             "it from its source (github.com/open-mmlab/OpenPCDet: `pip install -r requirements.txt && python "
             "setup.py develop`), then train the detector with OpenPCDet's tools/train.py and "
             "--pretrained_model <BEV-MAE checkpoint>.")
-    raise SystemExit(f"{cfg_file}: MODEL.NAME {cfg.MODEL.NAME!r} is a detector config; train it with OpenPCDet's "
-                     "tools/train.py --pretrained_model <BEV-MAE checkpoint>")
+    # With OpenPCDet: its own tools/train.py trains the detector, the plugin registered and the pre-trained
+    # weights (--pretrained_model or MODEL.PRETRAINED_MODEL) loading through the reporting loader.
+    from ..compat.finetune import FineTuneError, hand_off
+    from ..transfer import PretrainedLoadError
+
+    try:
+        code = hand_off(cfg, cfg_file, argv=sys.argv[1:])
+    except (FineTuneError, PretrainedLoadError) as err:
+        raise SystemExit(f"{cfg_file}: {err}")
+    raise SystemExit(code)
 
 
 def main(argv=None):
@@ -158,7 +167,7 @@ def main(argv=None):
         pin_memory=device.type == "cuda")
     model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
     if args.sync_bn and world_size > 1:
-        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        model = convert_sync_batchnorm(model, device)
     model.to(device)
     optimizer = build_optimizer(model, optim_cfg)
 
@@ -200,6 +209,8 @@ def main(argv=None):
         if tb_log is not None:
             tb_log.close()
     if is_distributed():
+        spread = max_parameter_spread(model)
+        logger.info(f"largest parameter difference between the {world_size} ranks: {spread:.3g}")
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return epoch_means

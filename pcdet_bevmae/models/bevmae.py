@@ -1,5 +1,6 @@
 """The BEVMAE pre-training network: stock VFE / encoder / HeightCompression, then the BEV-MAE decoder."""
 import torch
+import torch.distributed as dist
 import torch.nn as nn
 
 from .losses import density_loss, masked_chamfer
@@ -87,9 +88,20 @@ class BEVMAE(nn.Module):
                       ("bevmae_pred_points", "bevmae_pred_density", "bev_mask_cells")}
         return pred_dicts, {}
 
+    @staticmethod
+    def _cross_rank_scale(num_cells, device):
+        """Factor turning this rank's per-cell mean into its share of the mean over all ranks' cells, so that
+        DDP's gradient averaging gives the same step as one process with the whole batch."""
+        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+            return 1.0
+        total = torch.tensor([float(num_cells)], device=device)
+        dist.all_reduce(total)
+        return num_cells * dist.get_world_size() / max(total.item(), 1.0)
+
     def get_training_loss(self, batch_dict):
         pred_points = batch_dict["bevmae_pred_points"]
         num_cells = pred_points.shape[0]
+        scale = self._cross_rank_scale(num_cells, pred_points.device)
         tb_dict = {"num_masked_cells": float(num_cells),
                    "num_target_points": float(batch_dict["bev_mask_points"].shape[0])}
         if num_cells == 0:
@@ -99,6 +111,6 @@ class BEVMAE(nn.Module):
             return zero, tb_dict, {}
         loss_coord = masked_chamfer(pred_points, batch_dict["bev_mask_points"], batch_dict["bev_mask_point_cell"])
         loss_density = density_loss(batch_dict["bevmae_pred_density"], batch_dict["bev_mask_density"])
-        loss = self.w_coord * loss_coord + self.w_density * loss_density + batch_dict["bevmae_zero"]
+        loss = scale * (self.w_coord * loss_coord + self.w_density * loss_density) + batch_dict["bevmae_zero"]
         tb_dict.update(loss_coord=loss_coord.item(), loss_density=loss_density.item())
         return loss, tb_dict, {}

@@ -1,0 +1,161 @@
+"""Fine-tuning: a detector config given to our tools/train.py goes to OpenPCDet's own tools/train.py.
+
+The plugin is registered first, and the pre-trained weights (`--pretrained_model` or `MODEL.PRETRAINED_MODEL` in
+the detector config) load through `transfer.load_encoder_weights`: a `loaded/total` report per module, and a
+loud failure when an encoder weight would keep its initial value, unless `MODEL.PRETRAINED_STRICT: False`.
+
+OpenPCDet's train.py runs as OpenPCDet runs it: from its tools/ folder (found next to the `pcdet` package, or
+at $OPENPCDET_ROOT/tools), so `_BASE_CONFIG_: cfgs/dataset_configs/...` in detector configs resolves there and
+the output goes to OpenPCDet/output/<group>/<tag>/<extra_tag>. Paths on our command line are made absolute
+first. Flags only our pre-training has (--output_dir, --seed, --no_progress) are dropped with a note;
+`--local-rank` becomes `--local_rank`.
+"""
+import os
+import runpy
+import sys
+from pathlib import Path
+
+# Our flags that take a value, and those OpenPCDet's train.py lacks.
+_VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
+                "--launcher", "--tcp_port", "--seed", "--local_rank", "--local-rank", "--max_ckpt_save_num",
+                "--output_dir"}
+_DROPPED = {"--output_dir": "OpenPCDet writes to OpenPCDet/output/<group>/<cfg>/<extra_tag>",
+            "--seed": "OpenPCDet seeds with --fix_random_seed (666 + rank)",
+            "--no_progress": "OpenPCDet's train.py has no such flag"}
+_PATH_FLAGS = ("--ckpt", "--pretrained_model")
+
+
+class FineTuneError(RuntimeError):
+    pass
+
+
+def openpcdet_tools_dir():
+    """OpenPCDet's tools/ folder (holding train.py): $OPENPCDET_ROOT/tools, else next to the pcdet package."""
+    candidates = []
+    if os.environ.get("OPENPCDET_ROOT"):
+        candidates.append(Path(os.environ["OPENPCDET_ROOT"]).expanduser() / "tools")
+    import pcdet
+    candidates.append(Path(pcdet.__file__).resolve().parents[1] / "tools")
+    for candidate in candidates:
+        if (candidate / "train.py").is_file():
+            return candidate.resolve()
+    raise FineTuneError(
+        f"OpenPCDet's tools/train.py not found (looked in {', '.join(map(str, candidates))}): fine-tuning runs "
+        "OpenPCDet's own training script; install OpenPCDet from its source tree (`python setup.py develop`) or "
+        "set OPENPCDET_ROOT to the checkout")
+
+
+def _split(argv):
+    """[(flag, value or None)] for the flags before --set, and the --set remainder (with --set itself)."""
+    items, rest, i = [], [], 0
+    argv = list(argv)
+    while i < len(argv):
+        token = argv[i]
+        if token == "--set":
+            rest = argv[i:]
+            break
+        if token.startswith("--") and "=" in token:
+            flag, value = token.split("=", 1)
+            items.append((flag, value))
+        elif token in _VALUE_FLAGS and i + 1 < len(argv):
+            items.append((token, argv[i + 1]))
+            i += 1
+        else:
+            items.append((token, None))
+        i += 1
+    return items, rest
+
+
+def _opc_cfg_path(cfg_file, tools_dir):
+    """The config path for OpenPCDet's train.py: relative to tools/ when it lies there (so OpenPCDet's
+    output/<group>/<tag> naming works as usual), else absolute."""
+    path = Path(cfg_file).resolve()
+    try:
+        return path.relative_to(tools_dir).as_posix()
+    except ValueError:
+        return str(path)
+
+
+def _resolve_file(value, what, tools_dir):
+    path = Path(value).expanduser()
+    for candidate in ([path] if path.is_absolute() else [Path.cwd() / path, tools_dir / path]):
+        if candidate.is_file():
+            return str(candidate.resolve())
+    raise FineTuneError(f"{what} {value}: no such file (relative paths are tried from the working directory, "
+                        f"then from {tools_dir})")
+
+
+def pretrained_strict(model_cfg):
+    strict = model_cfg.get("PRETRAINED_STRICT", True)
+    if not isinstance(strict, bool):
+        raise FineTuneError(f"MODEL.PRETRAINED_STRICT = {strict!r}: True or False")
+    return strict
+
+
+def openpcdet_argv(argv, cfg, cfg_file, tools_dir):
+    """(argv for OpenPCDet's train.py, pretrained checkpoint or None, notes for the user)."""
+    items, rest = _split(argv)
+    out, notes, pretrained = [], [], None
+    for flag, value in items:
+        if flag in _DROPPED:
+            notes.append(f"{flag} is not passed on: {_DROPPED[flag]}")
+            continue
+        if flag == "--cfg_file":
+            value = _opc_cfg_path(cfg_file, tools_dir)
+        elif flag == "--local-rank":
+            flag = "--local_rank"
+        elif flag in _PATH_FLAGS:
+            value = _resolve_file(value, flag, tools_dir)
+            if flag == "--pretrained_model":
+                pretrained = value
+        out += [flag] if value is None else [flag, value]
+    if "--cfg_file" not in out:
+        out = ["--cfg_file", _opc_cfg_path(cfg_file, tools_dir)] + out
+    from_cfg = cfg.MODEL.get("PRETRAINED_MODEL", None)
+    if pretrained is None and from_cfg:
+        pretrained = _resolve_file(from_cfg, "MODEL.PRETRAINED_MODEL", tools_dir)
+        out += ["--pretrained_model", pretrained]
+    elif pretrained is not None and from_cfg:
+        notes.append(f"--pretrained_model {pretrained} is used instead of MODEL.PRETRAINED_MODEL {from_cfg}")
+    return out + rest, pretrained, notes
+
+
+def run_openpcdet_script(tools_dir, argv, script="train.py"):
+    """Run OpenPCDet's tools/<script> as `python <script> argv` from tools/, in this process."""
+    tools_dir = Path(tools_dir)
+    saved = os.getcwd(), list(sys.argv), list(sys.path)
+    os.chdir(tools_dir)
+    sys.path.insert(0, str(tools_dir))
+    sys.argv = [str(tools_dir / script)] + list(argv)
+    try:
+        runpy.run_path(str(tools_dir / script), run_name="__main__")
+    finally:
+        os.chdir(saved[0])
+        sys.argv[:] = saved[1]
+        sys.path[:] = saved[2]
+
+
+def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=print):
+    """Train the detector config `cfg_file` with OpenPCDet's training script, plugin registered and the
+    pre-trained weights loading through the reporting loader. Returns 0 when training finished."""
+    from . import openpcdet
+
+    if not openpcdet.available():
+        raise FineTuneError(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    tools_dir = Path(tools_dir).resolve() if tools_dir is not None else openpcdet_tools_dir()
+    strict = pretrained_strict(cfg.MODEL)
+    opc_argv, pretrained, notes = openpcdet_argv(argv, cfg, cfg_file, tools_dir)
+    out(f"pcdet_bevmae: {cfg.MODEL.NAME} is a detector config; handing it to OpenPCDet's {tools_dir / script}")
+    for note in notes:
+        out(f"pcdet_bevmae: note: {note}")
+    if pretrained is not None:
+        out(f"pcdet_bevmae: pre-trained weights {pretrained} load through the reporting loader "
+            f"(PRETRAINED_STRICT: {strict})")
+    restore = openpcdet.use_reporting_loader(pretrained, strict) if pretrained is not None else None
+    try:
+        run_openpcdet_script(tools_dir, opc_argv, script)
+    finally:
+        if restore is not None:
+            restore()
+    return 0

@@ -1,0 +1,73 @@
+"""Shared fixtures: the shipped Waymo config shrunk to a tiny range, and a DataProcessor runner."""
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+from easydict import EasyDict
+
+from pcdet_bevmae.config import cfg_from_yaml_file
+
+REPO = Path(__file__).resolve().parents[1]
+# 64 x 64 x 40 fine voxels of 0.1 x 0.1 x 0.15 m -> 8 x 8 BEV cells of 0.8 m; sparse shape [41, 64, 64].
+TINY_RANGE = [0.0, 0.0, -2.0, 6.4, 6.4, 4.0]
+
+_LOADED = {}
+
+
+def shipped_cfg(name="bevmae_pretrain"):
+    """A fresh copy of cfgs/waymo/<name>.yaml (loaded once per session)."""
+    if name not in _LOADED:
+        _LOADED[name] = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / f"{name}.yaml")
+    return copy.deepcopy(_LOADED[name])
+
+
+def make_tiny_cfg(name="bevmae_pretrain", pcr=TINY_RANGE, ratio=0.7, max_points=5, max_voxels=20000,
+                  augment=False, shuffle=False, coord_target="normalized", density_target="occupied_volume"):
+    """The shipped config (same structure, same steps) on a tiny range; augmentation and shuffling off unless
+    asked for, so point order and positions are predictable."""
+    cfg = shipped_cfg(name)
+    data = cfg.DATA_CONFIG
+    data.POINT_CLOUD_RANGE = list(pcr)
+    if not augment:
+        data.DATA_AUGMENTOR.AUG_CONFIG_LIST = []
+    steps = {s.NAME: s for s in data.DATA_PROCESSOR}
+    steps["shuffle_points"].SHUFFLE_ENABLED = EasyDict(train=shuffle, test=shuffle)
+    vox = steps["transform_points_to_voxels"]
+    vox.MAX_POINTS_PER_VOXEL = max_points
+    vox.MAX_NUMBER_OF_VOXELS = EasyDict(train=max_voxels, test=max_voxels)
+    mask = steps["bev_mae_masking"]
+    mask.MASK_RATIO = ratio
+    mask.COORD_TARGET = coord_target
+    mask.DENSITY_TARGET = density_target
+    return cfg
+
+
+def run_processor(processor, points, key=(0, 0, 0)):
+    """One hand-made sample through a DataProcessor, with a fixed per-sample random key."""
+    data = {"points": np.ascontiguousarray(points, dtype=np.float32), "use_lead_xyz": True,
+            "sample_rng_key": tuple(key)}
+    return processor.forward(data)
+
+
+@pytest.fixture
+def tiny_cfg():
+    return make_tiny_cfg
+
+
+@pytest.fixture
+def processor_for():
+    """processor_for(cfg, training=True) -> DataProcessor built from cfg.DATA_CONFIG."""
+    from pcdet_bevmae.processor import DataProcessor
+
+    def build(cfg, training=True):
+        data = cfg.DATA_CONFIG
+        num_features = len(data.POINT_FEATURE_ENCODING.used_feature_list)
+        return DataProcessor(data.DATA_PROCESSOR, point_cloud_range=data.POINT_CLOUD_RANGE, training=training,
+                             num_point_features=num_features)
+    return build
+
+
+@pytest.fixture
+def process():
+    return run_processor

@@ -1,0 +1,516 @@
+"""Pre-trained weights → detectors without OpenPCDet: key tables, check_transfer, export, the reporting loader,
+the nuScenes pre-training configs, and detector configs refused with a clear message."""
+import hashlib
+import logging
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from easydict import EasyDict
+from torch import nn
+
+from pcdet_bevmae.compat import finetune, openpcdet
+from pcdet_bevmae.config import cfg_from_yaml_file
+from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+from pcdet_bevmae.models import BACKBONES_3D, BEVMAE, build_network
+from pcdet_bevmae.models.vfe import MeanVFE
+from pcdet_bevmae.schema import validate_config
+from pcdet_bevmae.transfer import (
+    FIRST_LAYER_KEY, PretrainedLoadError, TransferError, check_transfer, describe_encoder, export_backbone,
+    input_channel_order, load_encoder_weights, plan_transfer, spconv_weight_keys,
+)
+
+REPO = Path(__file__).resolve().parents[1]
+TOOLS = REPO / "tools"
+HAVE_PCDET = openpcdet.available()
+
+# sha256[:16] of the sorted "key [shape]" lines of OpenPCDet's own state dicts (master 8cacccec, 5 input channels).
+STOCK_TABLES = {
+    ("VoxelResBackBone8x", None): (142, "5479d32efc43764e"),
+    ("VoxelResBackBone8x", False): (126, "db9a06f36818d8ef"),
+    ("VoxelBackBone8x", None): (72, "0700821563da0c02"),
+}
+WAYMO_FEATURES = ["x", "y", "z", "intensity", "elongation"]
+NUSCENES_FEATURES = ["x", "y", "z", "intensity", "timestamp"]
+
+
+def table_fingerprint(state):
+    lines = sorted(f"{k} [{','.join(map(str, v.shape))}]" for k, v in state.items())
+    return len(lines), hashlib.sha256(("\n".join(lines) + "\n").encode()).hexdigest()[:16]
+
+
+class _Encoder:
+    def __init__(self, n):
+        self.num_point_features = n
+
+
+class FakeDataset:
+    """What a detector reads from its dataset, computed from a data config."""
+
+    def __init__(self, cfg):
+        data = cfg.DATA_CONFIG
+        self.class_names = list(cfg.CLASS_NAMES)
+        self.dataset_cfg = data
+        self.point_cloud_range = np.array(data.POINT_CLOUD_RANGE, dtype=np.float32)
+        self.point_feature_encoder = _Encoder(len(data.POINT_FEATURE_ENCODING.used_feature_list))
+        vox = [s for s in data.DATA_PROCESSOR if s.NAME == "transform_points_to_voxels"][-1]
+        self.voxel_size = vox.VOXEL_SIZE
+        self.grid_size = np.round((self.point_cloud_range[3:] - self.point_cloud_range[:3])
+                                  / np.array(vox.VOXEL_SIZE, dtype=np.float32)).astype(np.int64)
+        self.depth_downsample_factor = None
+
+
+def pretrain_model(cfg_rel, seed=0):
+    cfg = validate_config(cfg_from_yaml_file(REPO / cfg_rel))
+    torch.manual_seed(seed)
+    model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=FakeDataset(cfg))
+    with torch.no_grad():  # distinct, non-initial values everywhere
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+        for name, b in model.named_buffers():
+            if b.is_floating_point():
+                b.add_(torch.rand_like(b))
+    return model
+
+
+def save(model, path, **extra):
+    state = checkpoint_state(model, epoch=3, it=30)
+    state.update(extra)
+    save_checkpoint(state, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpts")
+    res = pretrain_model("cfgs/waymo/bevmae_pretrain.yaml")
+    plain = pretrain_model("cfgs/waymo/bevmae_pretrain_voxelnet.yaml")
+    nobias = pretrain_model("cfgs/nuscenes/bevmae_transfusion_lidar.yaml")
+    out = {"res": save(res, root / "res.pth"), "plain": save(plain, root / "plain.pth"),
+           "nobias": save(nobias, root / "nobias.pth"), "res_model": res}
+    # The same weights as spconv 1.x stored them: [kD, kH, kW, in, out].
+    state = checkpoint_state(res)
+    keys = spconv_weight_keys(res)
+    state["model_state"] = {k: (v.permute(1, 2, 3, 4, 0).contiguous() if k in keys else v)
+                            for k, v in state["model_state"].items()}
+    out["spconv1"] = root / "spconv1.pth"
+    save_checkpoint(state, out["spconv1"])
+    out["spconv1_keys"] = keys
+    return out
+
+
+DATASETS = {
+    "waymo_dataset.yaml": {"POINT_CLOUD_RANGE": [-75.2, -75.2, -2, 75.2, 75.2, 4], "voxel": [0.1, 0.1, 0.15],
+                           "features": WAYMO_FEATURES},
+    "nuscenes_dataset.yaml": {"POINT_CLOUD_RANGE": [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], "voxel": [0.1, 0.1, 0.2],
+                              "features": NUSCENES_FEATURES},
+}
+
+
+@pytest.fixture(scope="module")
+def det_tree(tmp_path_factory):
+    """An OpenPCDet-like tools/cfgs tree: detector configs whose `_BASE_CONFIG_: cfgs/dataset_configs/...` paths are
+    relative to tools/, as in OpenPCDet (stand-ins for the stock configs, same encoder sections)."""
+    tools = tmp_path_factory.mktemp("opc") / "tools"
+    (tools / "cfgs" / "dataset_configs").mkdir(parents=True)
+    for name, spec in DATASETS.items():
+        data = {"DATASET": "X", "POINT_CLOUD_RANGE": spec["POINT_CLOUD_RANGE"],
+                "POINT_FEATURE_ENCODING": {"encoding_type": "absolute_coordinates_encoding",
+                                           "used_feature_list": spec["features"], "src_feature_list": spec["features"]},
+                "DATA_PROCESSOR": [{"NAME": "mask_points_and_boxes_outside_range", "REMOVE_OUTSIDE_BOXES": True},
+                                   {"NAME": "transform_points_to_voxels", "VOXEL_SIZE": spec["voxel"],
+                                    "MAX_POINTS_PER_VOXEL": 5,
+                                    "MAX_NUMBER_OF_VOXELS": {"train": 1000, "test": 1000}}]}
+        (tools / "cfgs" / "dataset_configs" / name).write_text(yaml.safe_dump(data))
+
+    def det(group, name, dataset, backbone, **extra):
+        (tools / "cfgs" / group).mkdir(exist_ok=True)
+        cfg = {"CLASS_NAMES": ["car"], "DATA_CONFIG": {"_BASE_CONFIG_": f"cfgs/dataset_configs/{dataset}"},
+               "MODEL": {"NAME": "CenterPoint", "VFE": {"NAME": "MeanVFE"}, "BACKBONE_3D": {"NAME": backbone, **extra},
+                         "MAP_TO_BEV": {"NAME": "HeightCompression", "NUM_BEV_FEATURES": 256}}}
+        path = tools / "cfgs" / group / name
+        path.write_text(yaml.safe_dump(cfg))
+        return path
+
+    return {
+        "centerpoint": det("waymo_models", "centerpoint.yaml", "waymo_dataset.yaml", "VoxelResBackBone8x"),
+        "centerpoint_without_resnet": det("waymo_models", "centerpoint_without_resnet.yaml", "waymo_dataset.yaml",
+                                          "VoxelBackBone8x"),
+        "transfusion_lidar": det("nuscenes_models", "transfusion_lidar.yaml", "nuscenes_dataset.yaml",
+                                 "VoxelResBackBone8x", USE_BIAS=False),
+        "cbgs_voxel01": det("nuscenes_models", "cbgs_voxel01_res3d_centerpoint.yaml", "nuscenes_dataset.yaml",
+                            "VoxelResBackBone8x"),
+        "pillar": det("waymo_models", "pillar.yaml", "waymo_dataset.yaml", "PillarBackBone8x"),
+        "tools": tools,
+    }
+
+
+def run_check(ckpt, cfg_file, **kwargs):
+    lines = []
+    code = check_transfer(ckpt, cfg_file, builder="project", out=lines.append, **kwargs)
+    return code, "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------- key tables
+
+
+@pytest.mark.parametrize("name,use_bias", list(STOCK_TABLES))
+def test_project_encoders_match_openpcdet_key_tables(name, use_bias):
+    cfg = EasyDict(NAME=name) if use_bias is None else EasyDict(NAME=name, USE_BIAS=use_bias)
+    encoder = BACKBONES_3D[name](model_cfg=cfg, input_channels=5, grid_size=np.array([1504, 1504, 40]))
+    assert table_fingerprint(encoder.state_dict()) == STOCK_TABLES[(name, use_bias)]
+
+
+@pytest.mark.parametrize("cfg_rel,table", [
+    ("cfgs/waymo/bevmae_pretrain.yaml", ("VoxelResBackBone8x", None)),
+    ("cfgs/waymo/bevmae_pretrain_voxelnet.yaml", ("VoxelBackBone8x", None)),
+    ("cfgs/nuscenes/bevmae_transfusion_lidar.yaml", ("VoxelResBackBone8x", False)),
+    ("cfgs/nuscenes/bevmae_cbgs_voxel0075_res3d_centerpoint.yaml", ("VoxelResBackBone8x", None)),
+    ("cfgs/nuscenes/bevmae_cbgs_voxel01_res3d_centerpoint.yaml", ("VoxelResBackBone8x", None)),
+])
+def test_every_pretraining_config_gives_its_targets_backbone_table(cfg_rel, table):
+    state = pretrain_model(cfg_rel).state_dict()
+    backbone = {k[len("backbone_3d."):]: v for k, v in state.items() if k.startswith("backbone_3d.")}
+    assert table_fingerprint(backbone) == STOCK_TABLES[table]
+    assert {k.split(".")[0] for k in state} == {"global_step", "vfe", "backbone_3d", "bevmae_decoder"}
+
+
+NUSCENES_TABLE = {  # issue 4's table: config -> (range, voxel, max points, max voxels train, cell, USE_BIAS)
+    "bevmae_transfusion_lidar": ([-54, -54, -5, 54, 54, 3], [0.075, 0.075, 0.2], 10, 120000, [0.6, 0.6], False),
+    "bevmae_cbgs_voxel0075_res3d_centerpoint": ([-54, -54, -5, 54, 54, 3], [0.075, 0.075, 0.2], 10, 120000,
+                                                [0.6, 0.6], None),
+    "bevmae_cbgs_voxel01_res3d_centerpoint": ([-51.2, -51.2, -5, 51.2, 51.2, 3], [0.1, 0.1, 0.2], 10, 60000,
+                                              [0.8, 0.8], None),
+}
+
+
+@pytest.mark.parametrize("name", list(NUSCENES_TABLE))
+def test_nuscenes_pretraining_configs(name):
+    path = REPO / "cfgs" / "nuscenes" / f"{name}.yaml"
+    cfg = validate_config(cfg_from_yaml_file(path))
+    pcr, voxel, max_points, max_voxels, cell, bias = NUSCENES_TABLE[name]
+    data = cfg.DATA_CONFIG
+    steps = {s.NAME: s for s in data.DATA_PROCESSOR}
+    assert data.DATASET == "NuScenesDataset" and data.MAX_SWEEPS == 10
+    assert data.POINT_FEATURE_ENCODING.used_feature_list == NUSCENES_FEATURES
+    assert data.POINT_CLOUD_RANGE == pytest.approx(pcr)
+    assert steps["transform_points_to_voxels"].VOXEL_SIZE == pytest.approx(voxel)
+    assert steps["transform_points_to_voxels"].MAX_POINTS_PER_VOXEL == max_points
+    assert steps["transform_points_to_voxels"].MAX_NUMBER_OF_VOXELS.train == max_voxels
+    assert steps["bev_mae_masking"].CELL_SIZE == pytest.approx(cell)
+    assert cfg.MODEL.BACKBONE_3D.get("USE_BIAS", None) is bias
+    assert not data.BALANCED_RESAMPLING and "gt_sampling" in data.DATA_AUGMENTOR.DISABLE_AUG_LIST
+    # OpenPCDet's cfg_from_yaml_file does not follow a base's own _BASE_CONFIG_: one level only.
+    raw = yaml.safe_load(path.read_text())
+    assert "_BASE_CONFIG_" not in raw
+    base = yaml.safe_load((REPO / raw["DATA_CONFIG"]["_BASE_CONFIG_"]).read_text())
+    assert "_BASE_CONFIG_" not in base
+    waymo = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
+    assert dict(cfg.MODEL, BACKBONE_3D=None) == dict(waymo.MODEL, BACKBONE_3D=None)
+    assert cfg.OPTIMIZATION == waymo.OPTIMIZATION
+
+
+# --------------------------------------------------------------------------------------------- check_transfer
+
+
+@pytest.mark.parametrize("ckpt,target,loaded", [
+    ("res", "centerpoint", "backbone_3d: 142/142"),
+    ("res", "cbgs_voxel01", "backbone_3d: 142/142"),
+    ("plain", "centerpoint_without_resnet", "backbone_3d: 72/72"),
+    ("nobias", "transfusion_lidar", "backbone_3d: 126/126"),
+])
+def test_check_transfer_ok_for_each_target(ckpts, det_tree, ckpt, target, loaded, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # _BASE_CONFIG_ resolves from the config's own tools/ folder, not the cwd
+    code, text = run_check(ckpts[ckpt], det_tree[target])
+    assert code == 0, text
+    assert loaded in text and "vfe: 0/0" in text and "RESULT: OK" in text
+    assert "bevmae_decoder.* (10)" in text  # what the detector leaves out is listed
+
+
+def test_check_transfer_biases_into_bias_free_encoder_load_with_a_note(ckpts, det_tree):
+    code, text = run_check(ckpts["res"], det_tree["transfusion_lidar"])
+    assert code == 0 and "backbone_3d: 126/126" in text
+    assert "16 block biases are dropped" in text and "bevmae_transfusion_lidar.yaml" in text
+
+
+def test_check_transfer_fails_on_wrong_layout(ckpts, det_tree):
+    code, text = run_check(ckpts["res"], det_tree["centerpoint_without_resnet"])
+    assert code == 1
+    assert "backbone_3d: 24/72" in text and "shape mismatches: 6" in text and "missing from the checkpoint: 42" in text
+    assert "backbone_3d.conv4.0.0.weight: detector (64, 3, 3, 3, 64), checkpoint (128, 3, 3, 3, 64)" in text
+    assert "bevmae_pretrain_voxelnet.yaml" in text and "RESULT: FAIL - 48 of 72" in text
+
+
+def test_check_transfer_fails_on_missing_biases(ckpts, det_tree):
+    code, text = run_check(ckpts["nobias"], det_tree["centerpoint"])
+    assert code == 1 and "missing from the checkpoint: 16" in text
+    assert "backbone_3d.conv1.0.conv1.bias: detector (16,)" in text and "USE_BIAS" in text
+
+
+def test_check_transfer_reports_spconv1_layouts(ckpts, det_tree):
+    code, text = run_check(ckpts["spconv1"], det_tree["centerpoint"])
+    assert code == 0, text
+    assert "spconv 1.x layouts: 21 weights" in text
+    assert "backbone_3d.conv_input.0.weight: (3, 3, 3, 5, 16) -> (16, 3, 3, 3, 5)" in text
+
+
+def test_check_transfer_first_layer_mismatch_and_feature_names(ckpts, det_tree, tmp_path):
+    xyzi = tmp_path / "xyzi.pth"
+    export_backbone(ckpts["res"], xyzi, keep_features=["x", "y", "z", "intensity"], feature_list=WAYMO_FEATURES,
+                    out=lambda _: None)
+    code, text = run_check(xyzi, det_tree["centerpoint"])
+    assert code == 1 and "backbone_3d: 141/142" in text
+    assert f"{FIRST_LAYER_KEY}: detector (16, 3, 3, 3, 5), checkpoint (16, 3, 3, 3, 4)" in text
+    assert "--keep_features" in text
+    # Same width, other features (Waymo elongation read as nuScenes timestamp): loads, with a warning.
+    code, text = run_check(_export(ckpts, tmp_path), det_tree["transfusion_lidar"])
+    assert code == 0 and "warning: the checkpoint's input channels are ['x', 'y', 'z', 'intensity', 'elongation']" in text
+
+
+def _export(ckpts, tmp_path):
+    path = tmp_path / "res_backbone.pth"
+    export_backbone(ckpts["res"], path, feature_list=WAYMO_FEATURES, out=lambda _: None)
+    return path
+
+
+def test_check_transfer_cli_exit_codes(ckpts, det_tree, tmp_path):
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    base = [sys.executable, str(TOOLS / "check_transfer.py"), "--ckpt"]
+    ok = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["centerpoint"]), "--builder", "project"],
+                        capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert "backbone_3d: 142/142" in ok.stdout
+    bad = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["centerpoint_without_resnet"]),
+                                 "--builder", "project"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert bad.returncode == 1 and "RESULT: FAIL" in bad.stdout
+    unknown = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["pillar"]), "--builder", "project"],
+                             capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert unknown.returncode == 2 and "PillarBackBone8x" in unknown.stderr and "OpenPCDet" in unknown.stderr
+
+
+def test_detector_config_base_elsewhere_needs_base_dir(ckpts, det_tree, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # outside a cfgs/ tree the base resolves from the cwd, as in OpenPCDet
+    moved = tmp_path / "my_centerpoint.yaml"
+    moved.write_text(det_tree["centerpoint"].read_text())
+    with pytest.raises(TransferError, match="--base_dir"):
+        run_check(ckpts["res"], moved)
+    code, _ = run_check(ckpts["res"], moved, base_dir=det_tree["tools"])
+    assert code == 0
+
+
+# --------------------------------------------------------------------------------------------- export
+
+
+def test_export_backbone_only(ckpts, tmp_path):
+    out = tmp_path / "sub" / "backbone.pth"
+    lines = []
+    export_backbone(ckpts["res"], out, feature_list=WAYMO_FEATURES, out=lines.append)
+    state = torch.load(out, map_location="cpu", weights_only=True)
+    assert set(state) == {"model_state", "version", "used_feature_list"}
+    assert state["version"].startswith("pcdet_bevmae+") and state["used_feature_list"] == WAYMO_FEATURES
+    source = ckpts["res_model"].state_dict()
+    assert list(state["model_state"]) == [k for k in source if k.startswith("backbone_3d.")]
+    assert all(torch.equal(v, source[k]) for k, v in state["model_state"].items())
+    assert not [p for p in out.parent.iterdir() if p.name != "backbone.pth"]  # no temp file left
+    text = "\n".join(lines)
+    assert "142 backbone_3d keys" in text and "left out 12 keys: global_step (1), vfe.* (1), bevmae_decoder.* (10)" in text
+
+
+def test_export_keep_features_slices_first_layer_by_name(ckpts, tmp_path):
+    out = tmp_path / "xyz_int.pth"
+    lines = []
+    export_backbone(ckpts["res"], out, keep_features=["intensity", "x", "y", "z"], feature_list=WAYMO_FEATURES,
+                    out=lines.append)
+    state = torch.load(out, map_location="cpu", weights_only=True)
+    before = ckpts["res_model"].state_dict()[FIRST_LAYER_KEY]
+    after = state["model_state"][FIRST_LAYER_KEY]
+    assert tuple(after.shape) == (16, 3, 3, 3, 4)
+    assert torch.equal(after, before[..., [0, 1, 2, 3]])  # OpenPCDet's order: x, y, z first
+    assert state["used_feature_list"] == ["x", "y", "z", "intensity"]
+    assert "(16, 3, 3, 3, 5) -> (16, 3, 3, 3, 4)" in "\n".join(lines)
+    # Re-export from the export: the stored feature list names its channels.
+    xyz = tmp_path / "xyz.pth"
+    export_backbone(out, xyz, keep_features=["x", "y", "z"], out=lambda _: None)
+    assert torch.equal(torch.load(xyz, weights_only=True)["model_state"][FIRST_LAYER_KEY], before[..., :3])
+    # nuScenes-style reorder: pick elongation as the 4th channel.
+    swap = tmp_path / "swap.pth"
+    export_backbone(ckpts["res"], swap, keep_features=["x", "y", "z", "elongation"], feature_list=WAYMO_FEATURES,
+                    out=lambda _: None)
+    assert torch.equal(torch.load(swap, weights_only=True)["model_state"][FIRST_LAYER_KEY], before[..., [0, 1, 2, 4]])
+
+
+def test_export_reads_features_from_the_run_folder(ckpts, tmp_path):
+    run = tmp_path / "run"
+    (run / "ckpt").mkdir(parents=True)
+    (run / "bevmae_pretrain.yaml").write_text((REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml").read_text())
+    ckpt = run / "ckpt" / "checkpoint_epoch_3.pth"
+    ckpt.write_bytes(Path(ckpts["res"]).read_bytes())
+    lines = []
+    export_backbone(ckpt, tmp_path / "o.pth", keep_features=["x", "y", "z"], out=lines.append)
+    assert "the run's config copy" in "\n".join(lines)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"keep_features": ["x", "y", "z"]}, "needs the pre-training feature list"),
+    ({"keep_features": ["x", "y", "z", "timestamp"], "feature_list": WAYMO_FEATURES}, "not among"),
+    ({"keep_features": ["x", "y", "intensity"], "feature_list": WAYMO_FEATURES}, "x, y, z"),
+    ({"keep_features": ["x", "y", "z", "z"], "feature_list": WAYMO_FEATURES}, "twice"),
+    ({"feature_list": ["x", "y", "z"]}, "3 input channels, but"),
+])
+def test_export_errors(ckpts, tmp_path, kwargs, match):
+    with pytest.raises(TransferError, match=match):
+        export_backbone(ckpts["res"], tmp_path / "o.pth", out=lambda _: None, **kwargs)
+    assert not (tmp_path / "o.pth").exists()
+
+
+def test_export_cli(ckpts, tmp_path):
+    out = tmp_path / "cli.pth"
+    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(ckpts["res"]), "--out",
+                           str(out), "--keep_features", "x,y,z", "--feature_list", ",".join(WAYMO_FEATURES)],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    assert proc.returncode == 0, proc.stderr
+    assert "(16, 3, 3, 3, 5) -> (16, 3, 3, 3, 3)" in proc.stdout and out.is_file()
+    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(ckpts["res"]), "--out",
+                           str(out), "--keep_features", "x,y,z"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "--pretrain_cfg" in proc.stderr
+
+
+# --------------------------------------------------------------------------------------------- reporting loader
+
+
+class TinyDetector(nn.Module):
+    """A detector's top-level layout: global_step, vfe, backbone_3d, dense_head."""
+
+    def __init__(self, backbone="VoxelResBackBone8x", use_bias=None, channels=5):
+        super().__init__()
+        self.register_buffer("global_step", torch.LongTensor(1).zero_())
+        self.vfe = MeanVFE(EasyDict(NAME="MeanVFE"), channels)
+        cfg = EasyDict(NAME=backbone) if use_bias is None else EasyDict(NAME=backbone, USE_BIAS=use_bias)
+        self.backbone_3d = BACKBONES_3D[backbone](model_cfg=cfg, input_channels=channels,
+                                                  grid_size=np.array([64, 64, 40]))
+        self.dense_head = nn.Linear(4, 2)
+
+
+def capture():
+    logger = logging.getLogger(f"test_transfer.{id(object())}")
+    logger.handlers.clear()
+    logger.propagate = False
+    logger.setLevel(logging.INFO)
+    records = []
+
+    class _H(logging.Handler):
+        def emit(self, record):
+            records.append(record.getMessage())
+    logger.addHandler(_H())
+    return logger, records
+
+
+def test_reporting_loader_reports_per_module(ckpts):
+    model = TinyDetector()
+    logger, lines = capture()
+    report = load_encoder_weights(model, ckpts["res"], logger=logger)
+    source = ckpts["res_model"].state_dict()
+    assert all(torch.equal(v, source[k]) for k, v in model.state_dict().items() if k.startswith("backbone_3d."))
+    assert "global_step: 1/1" in lines and "dense_head: 0/2" in lines and "backbone_3d: 142/142" in lines
+    assert lines[-1] == "==> Done (loaded 143/145)"
+    assert len(report.loaded) == 143
+
+
+def test_reporting_loader_strict_failure_names_every_weight(ckpts):
+    model = TinyDetector()  # biases in the blocks; the checkpoint has none
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    logger, _ = capture()
+    with pytest.raises(PretrainedLoadError) as err:
+        load_encoder_weights(model, ckpts["nobias"], logger=logger)
+    text = str(err.value)
+    assert "16 weights not updated from " + str(ckpts["nobias"]) in text
+    assert "backbone_3d.conv1.0.conv1.bias: expected shape (16,), found absent" in text
+    assert "backbone_3d.conv4.2.conv2.bias: expected shape (128,), found absent" in text
+    assert "USE_BIAS" in text and "PRETRAINED_STRICT: False" in text
+    assert all(torch.equal(v, before[k]) for k, v in model.state_dict().items())  # nothing changed
+
+
+def test_reporting_loader_strict_failure_shape(ckpts, tmp_path):
+    xyz = tmp_path / "xyz.pth"
+    export_backbone(ckpts["res"], xyz, keep_features=["x", "y", "z"], feature_list=WAYMO_FEATURES, out=lambda _: None)
+    with pytest.raises(PretrainedLoadError) as err:
+        load_encoder_weights(TinyDetector(), xyz, logger=capture()[0])
+    assert f"{FIRST_LAYER_KEY}: expected shape (16, 3, 3, 3, 5), found (16, 3, 3, 3, 3)" in str(err.value)
+    assert "--keep_features" in str(err.value)
+
+
+def test_reporting_loader_not_strict_loads_what_matches(ckpts):
+    model = TinyDetector()
+    logger, lines = capture()
+    report = load_encoder_weights(model, ckpts["nobias"], logger=logger, strict=False)
+    assert "backbone_3d: 126/142" in lines and len(report.loaded) == 127
+    assert any("keep their initial values" in line for line in lines)
+
+
+def test_reporting_loader_converts_spconv1(ckpts):
+    model = TinyDetector()
+    logger, lines = capture()
+    load_encoder_weights(model, ckpts["spconv1"], logger=logger)
+    source = ckpts["res_model"].state_dict()
+    assert all(torch.equal(v, source[k]) for k, v in model.state_dict().items() if k.startswith("backbone_3d."))
+    assert sum(line.startswith("Converted backbone_3d.") for line in lines) == 21
+    assert not list(Path(ckpts["spconv1"]).parent.glob(".*.tmp"))
+
+
+def test_plan_and_describe(ckpts):
+    state = ckpts["res_model"].state_dict()
+    info = describe_encoder(state)
+    assert info == {"name": "VoxelResBackBone8x", "bias": True, "in_channels": 5, "layout": "krsc", "num_keys": 142}
+    target = TinyDetector(backbone="VoxelBackBone8x").state_dict()
+    plan = plan_transfer(target, state)
+    assert plan.per_prefix(["backbone_3d"])["backbone_3d"] == (24, 72)
+    assert input_channel_order(["intensity", "x", "y", "z"]) == ["x", "y", "z", "intensity"]
+
+
+# --------------------------------------------------------------------------------------------- without OpenPCDet
+
+
+@pytest.mark.skipif(HAVE_PCDET, reason="OpenPCDet is installed here")
+def test_nothing_registered_without_openpcdet():
+    assert not openpcdet.available()
+    assert "not installed" in openpcdet.unavailable_reason()
+    assert "BEVMAE" not in sys.modules.get("pcdet.models.detectors", EasyDict(__all__={})).__all__
+
+
+@pytest.mark.skipif(HAVE_PCDET, reason="OpenPCDet is installed here")
+def test_detector_config_without_openpcdet_says_how_to_install(det_tree, ckpts):
+    proc = subprocess.run([sys.executable, str(TOOLS / "train.py"), "--cfg_file", str(det_tree["centerpoint"]),
+                           "--pretrained_model", str(ckpts["res"])], capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    assert proc.returncode == 1
+    assert "is a detector config. Fine-tuning needs OpenPCDet" in proc.stderr
+    assert "github.com/open-mmlab/OpenPCDet" in proc.stderr and "setup.py develop" in proc.stderr
+
+
+def test_hand_off_arguments(det_tree, ckpts, tmp_path, monkeypatch):
+    """The command line OpenPCDet's train.py receives (no OpenPCDet needed to work it out)."""
+    tools = det_tree["tools"]
+    monkeypatch.chdir(tmp_path)
+    cfg = EasyDict(MODEL=EasyDict(NAME="CenterPoint"))
+    rel_ckpt = os.path.relpath(ckpts["res"], tmp_path)
+    argv = ["--cfg_file", str(det_tree["centerpoint"]), "--pretrained_model", rel_ckpt, "--output_dir", "x",
+            "--seed", "3", "--no_progress", "--local-rank=1", "--epochs", "2", "--set", "OPTIMIZATION.LR", "0.1"]
+    out, pretrained, notes = finetune.openpcdet_argv(argv, cfg, det_tree["centerpoint"], tools)
+    assert out == ["--cfg_file", "cfgs/waymo_models/centerpoint.yaml", "--pretrained_model", str(ckpts["res"]),
+                   "--local_rank", "1", "--epochs", "2", "--set", "OPTIMIZATION.LR", "0.1"]
+    assert pretrained == str(ckpts["res"]) and len(notes) == 3
+    # MODEL.PRETRAINED_MODEL in the detector config becomes --pretrained_model.
+    cfg.MODEL.PRETRAINED_MODEL = rel_ckpt
+    out, pretrained, _ = finetune.openpcdet_argv(["--cfg_file", str(det_tree["centerpoint"])], cfg,
+                                                 det_tree["centerpoint"], tools)
+    assert out[-2:] == ["--pretrained_model", str(ckpts["res"])] and pretrained == str(ckpts["res"])
+    cfg.MODEL.PRETRAINED_MODEL = "nowhere.pth"
+    with pytest.raises(finetune.FineTuneError, match="nowhere.pth: no such file"):
+        finetune.openpcdet_argv([], cfg, det_tree["centerpoint"], tools)
+    with pytest.raises(finetune.FineTuneError, match="PRETRAINED_STRICT"):
+        finetune.pretrained_strict(EasyDict(PRETRAINED_STRICT="no"))

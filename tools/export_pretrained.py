@@ -1,0 +1,55 @@
+"""A backbone-only checkpoint from a BEV-MAE (or any OpenPCDet) checkpoint, for `--pretrained_model`.
+
+    python tools/export_pretrained.py --ckpt output/.../checkpoint_epoch_20.pth --out bevmae_backbone.pth
+    python tools/export_pretrained.py --ckpt CKPT --out xyz.pth --keep_features x,y,z          # cross-dataset
+    python tools/export_pretrained.py --ckpt CKPT --out nus4.pth --keep_features x,y,z,intensity
+
+The output holds `model_state` with the `backbone_3d.*` weights only (no decoder, point token or global_step),
+`version`, and `used_feature_list` (the first layer's input channels, when known). With --keep_features the
+first layer's input channels (the last dim of backbone_3d.conv_input.0.weight [16,3,3,3,C]) are kept by name,
+in OpenPCDet's order (x, y, z, then the others as listed); the names of the checkpoint's channels come from
+--feature_list, --pretrain_cfg, the checkpoint, or the config copy tools/train.py leaves in the run folder.
+The file is written atomically.
+"""
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+try:
+    import pcdet_bevmae  # noqa: F401
+except ImportError:  # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pcdet_bevmae.engine.checkpoint import CheckpointError
+from pcdet_bevmae.transfer import TransferError, export_backbone, parse_feature_list
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ckpt", required=True, help="checkpoint to export from")
+    parser.add_argument("--out", required=True, help="output .pth")
+    parser.add_argument("--keep_features", default=None,
+                        help="comma-separated point features the detector feeds, e.g. x,y,z or x,y,z,intensity")
+    parser.add_argument("--feature_list", default=None,
+                        help="comma-separated names of the checkpoint's input features (its used_feature_list)")
+    parser.add_argument("--pretrain_cfg", default=None, help="the pre-training config (for its used_feature_list)")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        export_backbone(args.ckpt, args.out,
+                        keep_features=parse_feature_list(args.keep_features) if args.keep_features else None,
+                        feature_list=parse_feature_list(args.feature_list) if args.feature_list else None,
+                        pretrain_cfg=args.pretrain_cfg)
+    except (TransferError, CheckpointError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    warnings.filterwarnings("ignore", category=UserWarning, module="spconv")
+    sys.exit(main())
