@@ -16,6 +16,7 @@ All work is O(points + voxels) with one lookup table of BEV-grid size; nothing f
 """
 from functools import partial
 
+import numba
 import numpy as np
 
 from .sample_rng import STREAM_MASK, sample_rng
@@ -45,6 +46,35 @@ def bev_grid(point_cloud_range, voxel_size, stride):
     return grid, cell_size, cells_w, cells_h
 
 
+@numba.njit(cache=True, nogil=True)
+def _masked_point_targets(points, pcr, vsize, grid, stride, cells_w, cell_row, centre_x, centre_y, centre_z, scale):
+    """One pass over the points: each point's voxel (floor((p - min) / v) in float32, as spconv assigns points),
+    its cell, and if that cell is masked, the point's row and offset to the cell centre divided by `scale`."""
+    n = points.shape[0]
+    rows = np.full(n, -1, dtype=np.int64)
+    hits = 0
+    for i in range(n):
+        ix = np.int64(np.floor((points[i, 0] - pcr[0]) / vsize[0]))
+        iy = np.int64(np.floor((points[i, 1] - pcr[1]) / vsize[1]))
+        iz = np.int64(np.floor((points[i, 2] - pcr[2]) / vsize[2]))
+        if 0 <= ix < grid[0] and 0 <= iy < grid[1] and 0 <= iz < grid[2]:
+            rows[i] = cell_row[(iy // stride) * cells_w + ix // stride]
+            if rows[i] >= 0:
+                hits += 1
+    offsets = np.empty((hits, 3), dtype=np.float32)
+    out_rows = np.empty(hits, dtype=np.int64)
+    k = 0
+    for i in range(n):
+        row = rows[i]
+        if row >= 0:
+            offsets[k, 0] = (points[i, 0] - centre_x[row]) / scale[0]
+            offsets[k, 1] = (points[i, 1] - centre_y[row]) / scale[1]
+            offsets[k, 2] = (points[i, 2] - centre_z) / scale[2]
+            out_rows[k] = row
+            k += 1
+    return offsets, out_rows
+
+
 def point_voxel_indices(points_xyz, point_cloud_range, voxel_size, grid):
     """Integer voxel indices (x, y, z) of points, and which of them lie inside the grid.
 
@@ -69,31 +99,27 @@ def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, vo
     nonempty[voxel_cell] = True
     nonempty_cells = np.flatnonzero(nonempty)
     n_mask = num_cells_to_mask(len(nonempty_cells), ratio)
-    masked_cells = np.sort(nonempty_cells[rng.choice(len(nonempty_cells), n_mask, replace=False)])
+    masked_cells = np.sort(nonempty_cells[rng.permutation(len(nonempty_cells))[:n_mask]])
 
     cell_row = np.full(cells_w * cells_h, -1, dtype=np.int64)
     cell_row[masked_cells] = np.arange(n_mask)
     voxel_row = cell_row[voxel_cell]
     voxel_masked = voxel_row >= 0
 
-    idx, inside = point_voxel_indices(points[:, :3], pcr, voxel_size, grid)
-    point_row = np.full(len(points), -1, dtype=np.int64)
-    point_row[inside] = cell_row[(idx[inside, 1] // stride) * cells_w + idx[inside, 0] // stride]
-    in_mask = point_row >= 0
-    gt_xyz = points[in_mask, :3].astype(np.float32)
-    gt_row = point_row[in_mask]
-
     cell_y = masked_cells // cells_w
     cell_x = masked_cells % cells_w
-    centre_x = pcr[0] + (cell_x + 0.5) * cell_size[0]
-    centre_y = pcr[1] + (cell_y + 0.5) * cell_size[1]
-    centre_z = (pcr[2] + pcr[5]) / 2
-    offsets = np.stack([gt_xyz[:, 0] - centre_x[gt_row], gt_xyz[:, 1] - centre_y[gt_row],
-                        gt_xyz[:, 2] - centre_z], axis=1)
+    centre_x = (pcr[0] + (cell_x + 0.5) * cell_size[0]).astype(np.float32)
+    centre_y = (pcr[1] + (cell_y + 0.5) * cell_size[1]).astype(np.float32)
+    centre_z = np.float32((pcr[2] + pcr[5]) / 2)
     if coord_target == "normalized":
-        offsets = offsets / np.array([cell_size[0], cell_size[1], pcr[5] - pcr[2]], dtype=np.float32)
-    elif coord_target != "absolute":
+        scale = np.array([cell_size[0], cell_size[1], pcr[5] - pcr[2]], dtype=np.float32)
+    elif coord_target == "absolute":
+        scale = np.ones(3, dtype=np.float32)
+    else:
         raise ValueError(f"COORD_TARGET {coord_target!r}: use one of {COORD_TARGETS}")
+    offsets, gt_row = _masked_point_targets(
+        np.ascontiguousarray(points[:, :3], dtype=np.float32), pcr, np.asarray(voxel_size, dtype=np.float32),
+        grid, stride, cells_w, cell_row, centre_x, centre_y, centre_z, scale)
 
     num_points = np.bincount(gt_row, minlength=n_mask).astype(np.float32)
     if density_target == "occupied_volume":
@@ -110,7 +136,7 @@ def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, vo
     return {
         "voxel_masked": voxel_masked,
         "bev_mask_cells": np.stack([cell_y, cell_x], axis=1).astype(np.int32),
-        "bev_mask_points": offsets.astype(np.float32),
+        "bev_mask_points": offsets,
         "bev_mask_point_cell": gt_row.astype(np.int32),
         "bev_mask_density": density.astype(np.float32),
     }
