@@ -35,7 +35,7 @@ demo: $(VENV)/.installed
 	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
 
 clean:
 	rm -rf $(VENV) output build *.egg-info

@@ -71,3 +71,15 @@ def processor_for():
 @pytest.fixture
 def process():
     return run_processor
+
+
+@pytest.fixture
+def one_thread():
+    """Run torch single-threaded: on a 2-core machine shared with other work, OpenMP's spinning threads make
+    small sparse-conv steps up to 10x slower and the timing erratic."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -12,7 +12,7 @@ import pytest
 
 from conftest import TINY_RANGE
 from pcdet_bevmae.datasets.dataset import collate_batch
-from pcdet_bevmae.processor.bev_masking import draw_bev_mask, point_voxel_indices
+from pcdet_bevmae.processor.bev_masking import draw_bev_mask
 
 VOXEL = [0.1, 0.1, 0.15]
 STRIDE = 8
@@ -112,10 +112,6 @@ def test_expected_count_helper_rounds_half_up():
     assert expected_mask_count(0.7, 1) == 0 and expected_mask_count(0.7, 2) == 1
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bev_masking.num_cells_to_mask computes floor(ratio * n + 0.5) in binary floating point: 0.7 * 45 is "
-    "31.499999999999996, so 31 cells are masked instead of round-half-up(31.5) = 32 (same for 0.7 with "
-    "n = 85, 165, 175, ...: 585 of n < 40000 at the default ratio)"))
 def test_mask_count_exact_decimal_halves_at_the_default_ratio():
     from pcdet_bevmae.processor.bev_masking import num_cells_to_mask
 
@@ -346,49 +342,67 @@ def test_every_in_range_point_of_a_masked_cell_is_a_target(tiny_cfg, processor_f
         np.testing.assert_allclose(sorted_rows(back), sorted_rows(want), atol=2e-6)
 
 
-def test_point_voxel_indices_agree_with_spconv(tiny_cfg, processor_for, process):
-    """The masking's point -> voxel assignment is the voxelizer's, boundaries included: each stored point's
-    computed index equals its voxel's coordinates, and points the voxelizer drops are 'outside'."""
-    rng = np.random.default_rng(11)
-    n = 4000
-    xyz = rng.uniform(np.array(TINY_RANGE[:3]) - 0.3, np.array(TINY_RANGE[3:]) + 0.3, size=(n, 3)).astype(np.float32)
-    # coordinates exactly on voxel faces (as float32), and one ulp either side
-    k = rng.integers(0, 65, size=(1500, 3))
-    faces = (np.array(TINY_RANGE[:3], np.float32) + k.astype(np.float32) * np.array(VOXEL, np.float32))
+def boundary_points(rng, n_random=3000, n_faces=1500):
+    """Random points around and inside the tiny range, plus coordinates exactly on voxel faces (as float32) and
+    one ulp either side, with extra weight on cell faces (multiples of 0.8 m) and the range limits. Column 3
+    is a point id (exact in float32)."""
+    lo, hi = np.array(TINY_RANGE[:3]), np.array(TINY_RANGE[3:])
+    xyz = rng.uniform(lo - 0.3, hi + 0.3, size=(n_random, 3)).astype(np.float32)
+    k = rng.integers(0, 65, size=(n_faces, 3))
+    k[: n_faces // 2, :2] = 8 * rng.integers(0, 9, size=(n_faces // 2, 2))        # cell faces in x and y
+    faces = np.array(TINY_RANGE[:3], np.float32) + k.astype(np.float32) * np.array(VOXEL, np.float32)
     faces[:, 2] = np.minimum(faces[:, 2], 4.0)
     jitter = rng.integers(-1, 2, size=faces.shape)
     faces = np.where(jitter > 0, np.nextafter(faces, np.float32(np.inf)),
                      np.where(jitter < 0, np.nextafter(faces, np.float32(-np.inf)), faces)).astype(np.float32)
-    limits = np.array([[0, 0, -2], [6.4, 6.4, 4], [6.3999996, 6.3999996, 3.9999998]], np.float32)
+    limits = np.array([[0, 0, -2], [6.4, 6.4, 4], [6.3999996, 6.3999996, 3.9999998], [0.8, 1.6, 0]], np.float32)
     xyz = np.concatenate([xyz, faces, limits]).astype(np.float32)
-    ids = np.arange(len(xyz), dtype=np.float32)  # exact in float32
-    points = np.concatenate([xyz, ids[:, None], np.zeros((len(xyz), 1), np.float32)], axis=1)
+    ids = np.arange(len(xyz), dtype=np.float32)
+    return np.concatenate([xyz, ids[:, None], np.zeros((len(xyz), 1), np.float32)], axis=1)
 
-    cfg = tiny_cfg(ratio=0.9, max_points=64)  # large enough that every voxelized point is stored
+
+def spconv_cells_of_points(out):
+    """{point id: (cell_y, cell_x)} for every point spconv's voxelizer stored, from its voxel coordinates."""
+    cells = {}
+    for voxel, num, (iz, iy, ix) in zip(out["voxels"], out["voxel_num_points"], out["voxel_coords"]):
+        for row in voxel[:num]:
+            cells[int(row[3])] = (int(iy) // STRIDE, int(ix) // STRIDE)
+    return cells
+
+
+def test_masking_assigns_points_to_cells_as_spconv_voxelizes_them(tiny_cfg, processor_for, process):
+    """Boundaries included, a point is a target of a masked cell exactly when spconv put it into a voxel of that
+    cell; points spconv drops are never targets. Hence every masked cell has at least one target point."""
+    rng = np.random.default_rng(11)
+    points = boundary_points(rng)
+    cfg = tiny_cfg(ratio=0.5, max_points=64, coord_target="absolute")  # a cap no voxel reaches: all stored
     cfg.DATA_CONFIG.DATA_PROCESSOR = [s for s in cfg.DATA_CONFIG.DATA_PROCESSOR
                                       if s.NAME != "mask_points_and_boxes_outside_range"]
     processor = processor_for(cfg)
-    out = process(processor, points)
-    assert out["voxel_num_points"].max() < 64
+    for seed in range(3):
+        out = process(processor, points, key=(seed, 0, 0))
+        assert out["voxel_num_points"].max() < 64
+        stored = spconv_cells_of_points(out)
+        assert len(stored) > 2500
+        rows = {cell: r for r, cell in enumerate(map(tuple, out["bev_mask_cells"].tolist()))}
+        assert 20 <= len(rows) <= 44
+        # the targets, as points again (absolute offset + cell centre), per masked cell
+        got = defaultdict(list)
+        for offset, r in zip(out["bev_mask_points"].astype(np.float64), out["bev_mask_point_cell"]):
+            cy, cx = out["bev_mask_cells"][r]
+            got[int(r)].append(offset + [(cx + 0.5) * 0.8, (cy + 0.5) * 0.8, 1.0])
+        want = defaultdict(list)
+        for p in points:
+            cell = stored.get(int(p[3]))
+            if cell in rows:
+                want[rows[cell]].append(p[:3].astype(np.float64))
+        assert sorted(got) == sorted(want) == list(range(len(rows)))       # every masked cell has targets
+        for r in want:
+            assert len(got[r]) == len(want[r]), r      # exact: a point in the wrong cell changes two counts
+            g, w = np.array(got[r]), np.array(want[r])
+            dist = np.abs(g[:, None, :] - w[None, :, :]).max(axis=2)
+            assert dist.min(axis=1).max() < 2e-6 and dist.min(axis=0).max() < 2e-6, r
 
-    stored = {}
-    for voxel, num, (iz, iy, ix) in zip(out["voxels"], out["voxel_num_points"], out["voxel_coords"]):
-        for row in voxel[:num]:
-            stored[int(row[3])] = (ix, iy, iz)
-    grid = np.array([64, 64, 40])
-    idx, inside = point_voxel_indices(points[:, :3], TINY_RANGE, VOXEL, grid)
-    assert inside.sum() == len(stored) and len(stored) > 3000
-    for i in range(len(points)):
-        if i in stored:
-            assert inside[i] and tuple(idx[i]) == stored[i], (points[i, :3], idx[i], stored[i])
-        else:
-            assert not inside[i], points[i, :3]
-    # hence every masked cell has at least one target point
-    counts = np.bincount(out["bev_mask_point_cell"], minlength=len(out["bev_mask_cells"]))
-    assert len(counts) == len(out["bev_mask_cells"]) > 0 and counts.min() >= 1
-
-
-# ---------------------------------------------------------------------------------------------- collate
 
 def test_collate_batch_indices_and_cell_offsets(tiny_cfg, processor_for, process):
     processor = processor_for(tiny_cfg(ratio=0.5))

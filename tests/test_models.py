@@ -1,5 +1,4 @@
 """Encoders (stock key tables), the token VFE, the BEVMAE network, and a tiny training run."""
-import logging
 import math
 from collections import defaultdict
 
@@ -200,7 +199,7 @@ def brute_voxel_means(points):
 # ---------------------------------------------------------------------------------------------- forward
 
 @pytest.mark.parametrize("layout", ["res_bias", "plain"])
-def test_encoder_forward_contract(layout, tiny_cfg):
+def test_encoder_forward_contract(layout, tiny_cfg, one_thread):
     cls, model_cfg, _, _, _, _ = LAYOUTS[layout]
     cfg = tiny_cfg()
     ds = ListDataset(cfg, random_scans(2, k=30), training=False)
@@ -320,7 +319,7 @@ def test_bevmae_state_dict_prefixes(cfg_name, backbone, layout, tiny_cfg):
     assert (256, 256, 3, 3) in decoder.values() and (60, 256) in decoder.values() and (1, 256) in decoder.values()
 
 
-def test_decoder_reads_the_masked_cells_of_the_bev_map(tiny_cfg):
+def test_decoder_reads_the_masked_cells_of_the_bev_map(tiny_cfg, one_thread):
     """On a non-square grid whose side is not a multiple of 8 (65 x 48 voxels -> 9 x 6 cells), the BEV map has the
     masking's cell grid and each masked cell's predictions come from that cell's decoded feature."""
     pcr = [0.0, 0.0, -2.0, 6.5, 4.8, 4.0]
@@ -358,7 +357,7 @@ def single_cell_scans(n, seed=0):
     return [cell_scan(rng, [(int(rng.integers(8)), int(rng.integers(8)))], points_per_cell=100) for _ in range(n)]
 
 
-def test_batch_without_masked_cells_gives_zero_loss_and_zero_grads(tiny_cfg):
+def test_batch_without_masked_cells_gives_zero_loss_and_zero_grads(tiny_cfg, one_thread):
     cfg = tiny_cfg()
     ds = ListDataset(cfg, single_cell_scans(2), training=True)
     batch = batch_of(ds, [0, 1])
@@ -375,7 +374,7 @@ def test_batch_without_masked_cells_gives_zero_loss_and_zero_grads(tiny_cfg):
     assert tb["num_masked_cells"] == 0
 
 
-def test_point_token_false_runs_end_to_end(tiny_cfg):
+def test_point_token_false_runs_end_to_end(tiny_cfg, one_thread):
     cfg = tiny_cfg(ratio=0.5)
     cfg.MODEL.VFE.POINT_TOKEN = False
     ds = ListDataset(cfg, random_scans(2, k=20, seed=5), training=True)
@@ -402,7 +401,7 @@ def structured_scan(rng):
     return np.concatenate([xyz, feats], axis=1).astype(np.float32)
 
 
-def test_tiny_training_run_loss_falls_and_token_moves(tmp_path, tiny_cfg):
+def test_tiny_training_run_loss_falls_and_token_moves(tmp_path, tiny_cfg, one_thread):
     """A few dozen steps of OpenPCDet's iteration (schedule, forward, backward, clip, step) on the shipped
     config's structure: FolderDataset scans, shipped augmentations, the model, adam_onecycle + one-cycle."""
     from pcdet_bevmae.datasets import build_dataloader

@@ -8,7 +8,8 @@ OpenPCDet's train.py runs as OpenPCDet runs it: from its tools/ folder (found ne
 at $OPENPCDET_ROOT/tools), so `_BASE_CONFIG_: cfgs/dataset_configs/...` in detector configs resolves there and
 the output goes to OpenPCDet/output/<group>/<tag>/<extra_tag>. Paths on our command line are made absolute
 first. Flags only our pre-training has (--output_dir, --seed, --no_progress) are dropped with a note;
-`--local-rank` becomes `--local_rank`.
+`--local-rank` becomes `--local_rank`. During the run torch's weights-only unpickler accepts numpy scalars, which
+OpenPCDet's own checkpoints contain (torch>=2.6 otherwise refuses them in its resume and evaluation).
 """
 import os
 import runpy
@@ -138,6 +139,7 @@ def run_openpcdet_script(tools_dir, argv, script="train.py"):
 def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=print):
     """Train the detector config `cfg_file` with OpenPCDet's training script, plugin registered and the
     pre-trained weights loading through the reporting loader. Returns 0 when training finished."""
+    from ..transfer import numpy_scalars_allowed
     from . import openpcdet
 
     if not openpcdet.available():
@@ -154,7 +156,10 @@ def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=pr
             f"(PRETRAINED_STRICT: {strict})")
     restore = openpcdet.use_reporting_loader(pretrained, strict) if pretrained is not None else None
     try:
-        run_openpcdet_script(tools_dir, opc_argv, script)
+        # OpenPCDet's own checkpoints hold numpy scalars, which torch>=2.6's default weights-only torch.load
+        # refuses: its resume would silently start over and its evaluation after training would fail.
+        with numpy_scalars_allowed():
+            run_openpcdet_script(tools_dir, opc_argv, script)
     finally:
         if restore is not None:
             restore()

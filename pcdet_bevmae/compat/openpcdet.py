@@ -137,8 +137,9 @@ def _detector_class():
 
 
 def is_bevmae_data_config(dataset_cfg):
-    steps = dataset_cfg.get("DATA_PROCESSOR", None) if hasattr(dataset_cfg, "get") else None
-    return any(getattr(step, "get", lambda _: None)("NAME") == "bev_mae_masking" for step in steps or [])
+    """A BEV-MAE data config lists the bev_mae_masking step in its DATA_PROCESSOR."""
+    steps = dataset_cfg.get("DATA_PROCESSOR", None) if isinstance(dataset_cfg, dict) else None
+    return any(isinstance(step, dict) and step.get("NAME") == "bev_mae_masking" for step in steps or [])
 
 
 def label_free_data_config(dataset_cfg, logger=None):

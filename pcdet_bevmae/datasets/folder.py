@@ -20,7 +20,8 @@ class FolderDataset(PretrainDataset):
             raise FileNotFoundError(f"no {suffixes} scans under {self.root_path}")
         self.num_columns = len(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
         if logger is not None:
-            logger.info(f"Folder dataset {self.root_path}: {len(self.files)} scans, {self.num_columns} columns")
+            logger.info(f"Folder dataset {self.root_path}: {len(self.files)} scans (every {interval}th, "
+                        f"SAMPLED_INTERVAL), {self.num_columns} columns")
 
     def __len__(self):
         return len(self.files)

@@ -14,6 +14,7 @@ writes, for that sample:
 
 All work is O(points + voxels) with one lookup table of BEV-grid size; nothing full-resolution is built.
 """
+from fractions import Fraction
 from functools import partial
 
 import numba
@@ -31,7 +32,8 @@ def num_cells_to_mask(num_nonempty, ratio):
     """round(ratio * n) (halves up), keeping one cell visible, and one masked once there are two."""
     if num_nonempty <= 1:
         return 0
-    n = int(np.floor(ratio * num_nonempty + 0.5))
+    # Exact decimal arithmetic: in binary floating point 0.7 * 45 is 31.4999..., which would round down.
+    n = int(Fraction(str(ratio)) * num_nonempty + Fraction(1, 2))
     return int(min(max(n, 1), num_nonempty - 1))
 
 
@@ -73,18 +75,6 @@ def _masked_point_targets(points, pcr, vsize, grid, stride, cells_w, cell_row, c
             out_rows[k] = row
             k += 1
     return offsets, out_rows
-
-
-def point_voxel_indices(points_xyz, point_cloud_range, voxel_size, grid):
-    """Integer voxel indices (x, y, z) of points, and which of them lie inside the grid.
-
-    Computed in float32 with floor((p - min) / v), the way spconv's voxelizer assigns points.
-    """
-    pcr = np.asarray(point_cloud_range, dtype=np.float32)
-    vsize = np.asarray(voxel_size, dtype=np.float32)
-    idx = np.floor((points_xyz.astype(np.float32) - pcr[:3]) / vsize).astype(np.int64)
-    inside = np.all((idx >= 0) & (idx < grid), axis=1)
-    return idx, inside
 
 
 def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, voxel_size, point_cloud_range,
