@@ -56,54 +56,6 @@ def _shape(value):
     return tuple(value.shape) if hasattr(value, "shape") else None
 
 
-def _numpy_scalar_globals():
-    core = getattr(np, "_core", None) or np.core
-    allowed = [core.multiarray.scalar, np.dtype]
-    if core is not getattr(np, "core", core):  # also the pre-2.0 name, found in files numpy 1.x wrote
-        allowed.append((core.multiarray.scalar, "numpy.core.multiarray.scalar"))
-    dtypes = getattr(np, "dtypes", None)
-    for name in ("Float64DType", "Float32DType", "Int64DType", "Int32DType", "BoolDType"):
-        if dtypes is not None and hasattr(dtypes, name):
-            allowed.append(getattr(dtypes, name))
-    return allowed
-
-
-_SAFE_DEPTH = [0]
-
-
-@contextmanager
-def numpy_scalars_allowed():
-    """OpenPCDet's own checkpoints hold numpy scalars (the one-cycle lr in optimizer_state), which torch's
-    weights-only unpickler refuses; let it rebuild numpy scalars and dtypes, nothing else beyond its defaults."""
-    safe_globals = getattr(torch.serialization, "safe_globals", None)
-    if safe_globals is None or _SAFE_DEPTH[0] > 0:  # torch's context removes its globals on exit: enter once
-        _SAFE_DEPTH[0] += 1
-        try:
-            yield
-        finally:
-            _SAFE_DEPTH[0] -= 1
-        return
-    allowed = _numpy_scalar_globals()
-    context = safe_globals(allowed)
-    try:
-        context.__enter__()
-    except (TypeError, ValueError, AttributeError):  # a torch without the (obj, name) form
-        context = safe_globals([g for g in allowed if not isinstance(g, tuple)])
-        context.__enter__()
-    _SAFE_DEPTH[0] += 1
-    try:
-        yield
-    finally:
-        _SAFE_DEPTH[0] -= 1
-        context.__exit__(None, None, None)
-
-
-def read_checkpoint(filename):
-    """engine.checkpoint.load_checkpoint (weights only, CPU), accepting OpenPCDet's numpy scalars."""
-    with numpy_scalars_allowed():
-        return load_checkpoint(filename)
-
-
 def spconv_weight_keys(model):
     """State-dict keys of the weights of every spconv convolution in `model`."""
     try:
@@ -292,7 +244,7 @@ def load_encoder_weights(model, filename, logger=None, strict=True, encoder_pref
     logger = logger or _LOG
     filename = os.fspath(filename)
     model = model.module if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)) else model
-    state = read_checkpoint(filename)
+    state = load_checkpoint(filename)
     source = state["model_state"]
     target = model.state_dict()
     plan = plan_transfer(target, source, spconv_weight_keys(model))
@@ -305,8 +257,7 @@ def load_encoder_weights(model, filename, logger=None, strict=True, encoder_pref
         logger.info("Converted %s from %s to %s (%s)", entry.key, entry.found, entry.expected, entry.note)
     with _state_file(filename, state, plan) as path:
         try:
-            with numpy_scalars_allowed():
-                report = load_pretrained(model, path, logger=logger, strict=strict, report_prefixes=encoder)
+            report = load_pretrained(model, path, logger=logger, strict=strict, report_prefixes=encoder)
         except ValueError as err:
             text = str(err).replace(path, filename)
             hints = mismatch_hints(plan, target, source)
@@ -428,7 +379,7 @@ def check_transfer(ckpt, cfg_file, base_dir=None, builder="auto", out=print, max
     vfe_classes, backbone_classes, source = encoder_registries(builder)
     stub = build_encoder(det_cfg, vfe_classes, backbone_classes, source)
     target = stub.state_dict()
-    state = read_checkpoint(ckpt)
+    state = load_checkpoint(ckpt)
     ckpt_state = state["model_state"]
     plan = plan_transfer(target, ckpt_state, spconv_weight_keys(stub))
 
@@ -550,7 +501,7 @@ def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None):
 def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretrain_cfg=None, out=print):
     """Write a checkpoint holding only `backbone_3d.*` (plus version), optionally with the first layer's input
     channels reduced / reordered to `keep_features`. Returns the written state."""
-    state = read_checkpoint(ckpt)
+    state = load_checkpoint(ckpt)
     source = state["model_state"]
     backbone = OrderedDict((k, v) for k, v in source.items() if k.startswith("backbone_3d."))
     if not backbone:

@@ -1,9 +1,11 @@
 # A CPU-sized BEV-MAE run on the generated demo scenes (`python tools/make_demo_data.py`).
 # Same model as cfgs/waymo/bevmae_pretrain.yaml, on a +-25.6 m range with 0.2 m voxels (1.6 m cells),
 # every frame used, and a higher learning rate for the short schedule.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+# Written out in full (one _BASE_CONFIG_ level) so that OpenPCDet's cfg_from_yaml_file loads it too.
+CLASS_NAMES: ['Vehicle', 'Pedestrian', 'Cyclist']
 
 DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml
     DATA_PATH: 'data/demo'
     POINT_CLOUD_RANGE: [-25.6, -25.6, -2, 25.6, 25.6, 4]
     SAMPLED_INTERVAL: {
@@ -35,7 +37,46 @@ DATA_CONFIG:
           COORD_TARGET: normalized
           DENSITY_TARGET: occupied_volume
 
+MODEL:
+    NAME: BEVMAE
+
+    VFE:
+        NAME: PointTokenVFE
+        POINT_TOKEN: True
+
+    BACKBONE_3D:
+        NAME: VoxelResBackBone8x
+
+    MAP_TO_BEV:
+        NAME: HeightCompression
+        NUM_BEV_FEATURES: 256
+
+    DECODER:
+        NAME: BEVMAEDecoder
+        TYPE: conv3x3
+        NUM_PRED_POINTS: 20
+
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 1.0
+
 OPTIMIZATION:
     BATCH_SIZE_PER_GPU: 2
     NUM_EPOCHS: 10
+
+    OPTIMIZER: adam_onecycle
     LR: 0.003
+    WEIGHT_DECAY: 0.01
+    MOMENTUM: 0.9
+
+    MOMS: [0.95, 0.85]
+    PCT_START: 0.4
+    DIV_FACTOR: 10
+    DECAY_STEP_LIST: [35, 45]
+    LR_DECAY: 0.1
+    LR_CLIP: 0.0000001
+
+    LR_WARMUP: False
+    WARMUP_EPOCH: 1
+
+    GRAD_NORM_CLIP: 10

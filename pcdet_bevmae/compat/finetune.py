@@ -139,7 +139,7 @@ def run_openpcdet_script(tools_dir, argv, script="train.py"):
 def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=print):
     """Train the detector config `cfg_file` with OpenPCDet's training script, plugin registered and the
     pre-trained weights loading through the reporting loader. Returns 0 when training finished."""
-    from ..transfer import numpy_scalars_allowed
+    from ..engine.checkpoint import numpy_scalars_allowed
     from . import openpcdet
 
     if not openpcdet.available():

@@ -8,6 +8,7 @@ import os
 import re
 import uuid
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,12 +128,55 @@ def prune_checkpoints(ckpt_dir, max_keep):
     return removed
 
 
+def _numpy_scalar_globals():
+    core = getattr(np, "_core", None) or np.core
+    allowed = [core.multiarray.scalar, np.dtype]
+    if core is not getattr(np, "core", core):  # also the pre-2.0 name, found in files numpy 1.x wrote
+        allowed.append((core.multiarray.scalar, "numpy.core.multiarray.scalar"))
+    dtypes = getattr(np, "dtypes", None)
+    for name in ("Float64DType", "Float32DType", "Int64DType", "Int32DType", "BoolDType"):
+        if dtypes is not None and hasattr(dtypes, name):
+            allowed.append(getattr(dtypes, name))
+    return allowed
+
+
+_SAFE_DEPTH = [0]
+
+
+@contextmanager
+def numpy_scalars_allowed():
+    """OpenPCDet's own checkpoints hold numpy scalars (the one-cycle lr in optimizer_state), which torch's
+    weights-only unpickler refuses; let it rebuild numpy scalars and dtypes, nothing else beyond its defaults."""
+    safe_globals = getattr(torch.serialization, "safe_globals", None)
+    if safe_globals is None or _SAFE_DEPTH[0] > 0:  # torch's context removes its globals on exit: enter once
+        _SAFE_DEPTH[0] += 1
+        try:
+            yield
+        finally:
+            _SAFE_DEPTH[0] -= 1
+        return
+    allowed = _numpy_scalar_globals()
+    context = safe_globals(allowed)
+    try:
+        context.__enter__()
+    except (TypeError, ValueError, AttributeError):  # a torch without the (obj, name) form
+        context = safe_globals([g for g in allowed if not isinstance(g, tuple)])
+        context.__enter__()
+    _SAFE_DEPTH[0] += 1
+    try:
+        yield
+    finally:
+        _SAFE_DEPTH[0] -= 1
+        context.__exit__(None, None, None)
+
+
 def _read(filename, map_location):
     filename = os.fspath(filename)
     if not os.path.isfile(filename):
         raise FileNotFoundError(2, "checkpoint not found", filename)
     try:
-        return torch.load(filename, map_location=map_location, weights_only=True)
+        with numpy_scalars_allowed():
+            return torch.load(filename, map_location=map_location, weights_only=True)
     except Exception as e:
         raise CheckpointError(filename, f"cannot be read ({type(e).__name__}: {e})") from e
 

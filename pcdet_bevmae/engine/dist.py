@@ -37,14 +37,17 @@ def init_dist_slurm(tcp_port, timeout_s=1800):
     return dist.get_world_size(), dist.get_rank(), local_rank
 
 
-def init_distributed(launcher, tcp_port=18888, local_rank=None):
-    """Returns (world_size, rank, local_rank); the world size is the real one across all nodes."""
+def init_distributed(launcher, tcp_port=18888, local_rank=None, timeout_s=1800):
+    """Returns (world_size, rank, local_rank); the world size is the real one across all nodes.
+
+    `timeout_s` bounds every collective: if a rank dies, the others fail with an error after at most that long
+    (torchrun and `srun --kill-on-bad-exit=1` end them sooner)."""
     if launcher == "none":
         return 1, 0, 0
     if launcher == "pytorch":
-        return init_dist_pytorch(local_rank)
+        return init_dist_pytorch(local_rank, timeout_s)
     if launcher == "slurm":
-        return init_dist_slurm(tcp_port)
+        return init_dist_slurm(tcp_port, timeout_s)
     raise ValueError(f"--launcher {launcher!r}: use none, pytorch or slurm")
 
 

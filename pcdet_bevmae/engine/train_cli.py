@@ -21,7 +21,7 @@ from .sync_bn import convert_sync_batchnorm
 from .trainer import train_model
 
 
-def parse_args(argv=None):
+def build_parser():
     parser = argparse.ArgumentParser(description="BEV-MAE pre-training")
     parser.add_argument("--cfg_file", type=str, required=True, help="pre-training config (yaml)")
     parser.add_argument("--batch_size", type=int, default=None, help="total batch size over all ranks")
@@ -32,6 +32,8 @@ def parse_args(argv=None):
     parser.add_argument("--pretrained_model", type=str, default=None, help="initialise weights from a checkpoint")
     parser.add_argument("--launcher", choices=["none", "pytorch", "slurm"], default="none")
     parser.add_argument("--tcp_port", type=int, default=18888)
+    parser.add_argument("--dist_timeout", type=int, default=1800,
+                        help="seconds a collective may wait before the run fails (a dead rank ends the others)")
     parser.add_argument("--sync_bn", action="store_true", default=False)
     parser.add_argument("--fix_random_seed", action="store_true", default=False)
     parser.add_argument("--seed", type=int, default=666, help="base seed of masks and augmentation")
@@ -43,7 +45,7 @@ def parse_args(argv=None):
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
-    return parser.parse_args(argv)
+    return parser
 
 
 def cfg_group_and_tag(cfg_file):
@@ -86,7 +88,7 @@ def set_random_seed(seed):
     torch.backends.cudnn.benchmark = False
 
 
-def refuse_detector_config(cfg, cfg_file):
+def refuse_detector_config(cfg, cfg_file, argv):
     try:
         import pcdet  # noqa: F401
     except ImportError:
@@ -101,25 +103,31 @@ def refuse_detector_config(cfg, cfg_file):
     from ..transfer import PretrainedLoadError
 
     try:
-        code = hand_off(cfg, cfg_file, argv=sys.argv[1:])
+        code = hand_off(cfg, cfg_file, argv=argv)
     except (FineTuneError, PretrainedLoadError) as err:
         raise SystemExit(f"{cfg_file}: {err}")
     raise SystemExit(code)
 
 
 def main(argv=None):
-    args = parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    # Detector configs go to OpenPCDet's tools/train.py, which has flags of its own: parse leniently first.
+    args, unknown = parser.parse_known_args(argv)
     try:
         cfg = cfg_from_yaml_file(args.cfg_file)
         if args.set_cfgs:
             cfg_from_list(args.set_cfgs, cfg)
         if cfg.MODEL.NAME != "BEVMAE":
-            refuse_detector_config(cfg, args.cfg_file)
+            refuse_detector_config(cfg, args.cfg_file, argv)
+        if unknown:
+            parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         validate_config(cfg)
     except ConfigError as err:
         raise SystemExit(f"config error in {args.cfg_file}: {err}")
 
-    world_size, rank, local_rank = init_distributed(args.launcher, args.tcp_port, args.local_rank)
+    world_size, rank, local_rank = init_distributed(args.launcher, args.tcp_port, args.local_rank,
+                                                   timeout_s=args.dist_timeout)
     optim_cfg = cfg.OPTIMIZATION
     if args.batch_size is None:
         batch_per_rank = optim_cfg.BATCH_SIZE_PER_GPU

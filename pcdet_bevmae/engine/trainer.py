@@ -33,7 +33,7 @@ def load_data_to_device(batch_dict, device):
 
 
 class BadSampleMonitor:
-    """Counts replaced scans per epoch and stops the run past a fraction of them."""
+    """Counts replaced scans and dropped non-finite points per epoch; stops the run past a fraction of bad scans."""
 
     def __init__(self, max_fraction, logger):
         self.max_fraction = max_fraction
@@ -41,13 +41,17 @@ class BadSampleMonitor:
         self.reset()
 
     def reset(self):
-        self.seen, self.bad = 0, []
+        self.seen, self.bad, self.nonfinite_points = 0, [], 0
 
     def update(self, batch):
         self.seen += batch["batch_size"]
         for message in batch.get("bad_samples", []):
             self.bad.append(message)
             self.logger.warning(f"bad sample replaced: {message}")
+        nonfinite = int(np.sum(batch.get("num_nonfinite_points", 0)))
+        if nonfinite:
+            self.nonfinite_points += nonfinite
+            self.logger.warning(f"dropped {nonfinite} NaN / inf points in frames {batch.get('frame_id')}")
 
     def check(self, epoch):
         if self.seen and len(self.bad) > self.max_fraction * self.seen:
@@ -110,6 +114,7 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
     bar.close()
     if rank == 0 and tb_log is not None:
         tb_log.add_scalar("train/bad_samples", len(bad_monitor.bad), accumulated_iter)
+        tb_log.add_scalar("train/nonfinite_points", bad_monitor.nonfinite_points, accumulated_iter)
     return accumulated_iter, losses
 
 
@@ -135,7 +140,7 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
         if rank == 0:
             logger.info(f"epoch {epoch + 1}/{total_epochs}: mean loss {mean:.4f} over {len(losses)} iterations, "
                         f"first {losses[0] if losses else math.nan:.4f}, last {losses[-1] if losses else math.nan:.4f}"
-                        f", bad samples {len(bad_monitor.bad)}")
+                        f", bad samples {len(bad_monitor.bad)}, NaN / inf points dropped {bad_monitor.nonfinite_points}")
             trained = epoch + 1
             if trained % ckpt_save_interval == 0 or trained == total_epochs:
                 prune_checkpoints(ckpt_dir, max_ckpt_save_num)

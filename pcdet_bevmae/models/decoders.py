@@ -1,34 +1,264 @@
-"""The BEV decoder and the per-cell prediction heads."""
+"""The BEV decoder and the per-cell prediction heads.
+
+`MODEL.DECODER.TYPE` picks the block run on the BEV map (method.md §3, the paper's decoder table):
+
+- `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE: True` the same conv and the
+  same BatchNorm are computed only on the cells where the conv's output can be non-zero (see `SupportConv3x3`);
+  outputs, statistics and gradients equal the dense version's.
+- `resblock`: a ResNet basic block: conv3x3-BN-ReLU-conv3x3-BN, plus the input, then ReLU.
+- `transformer`: one pre-norm transformer block (multi-head self-attention, then an MLP, each with a residual)
+  over non-overlapping `WINDOW_SIZE` x `WINDOW_SIZE` windows of BEV cells, with a learnable position embedding
+  per window position. A cell attends to the cells of its own window only; cells of the padding that completes
+  the last row / column of windows are never attended to. Only the windows holding a masked cell are computed.
+
+Whatever the type, `self.blocks(bev)` maps the whole [B, C, H, W] map to the decoded map (the reference used by
+the tests), and the heads are linear layers applied to the masked cells only (equal to 1x1 convs, but cheaper).
+A head whose loss weight is 0 is not built, so nothing is computed for it and no parameter goes unused.
+"""
+import math
+
+import torch
 import torch.nn as nn
+import torch.nn.functional as F
+
+DECODER_TYPES = ("conv3x3", "resblock", "transformer")
+
+
+class ResBlock(nn.Module):
+    """Two 3x3 convs with BatchNorm and an identity shortcut (He et al.'s basic block, same width)."""
+
+    def __init__(self, channels):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+
+    def forward(self, x):
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        return F.relu(out + x)
+
+
+class WindowTransformerBlock(nn.Module):
+    """Pre-norm transformer block over non-overlapping windows of a BEV map.
+
+    `forward(bev)` decodes the whole map; `partition` / `forward_windows` / the decoder's gather let a caller
+    decode only some windows (each window's output depends on that window's input only).
+    """
+
+    def __init__(self, channels, window_size=8, num_heads=8, mlp_ratio=4.0):
+        super().__init__()
+        if channels % num_heads:
+            raise ValueError(f"NUM_HEADS {num_heads} must divide the {channels} BEV channels")
+        self.channels, self.window_size, self.num_heads = channels, window_size, num_heads
+        self.pos_embed = nn.Parameter(torch.zeros(window_size * window_size, channels))
+        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        self.norm1 = nn.LayerNorm(channels)
+        self.qkv = nn.Linear(channels, 3 * channels)
+        self.proj = nn.Linear(channels, channels)
+        self.norm2 = nn.LayerNorm(channels)
+        hidden = int(round(channels * mlp_ratio))
+        self.mlp = nn.Sequential(nn.Linear(channels, hidden), nn.GELU(), nn.Linear(hidden, channels))
+
+    def grid(self, height, width):
+        ws = self.window_size
+        return -(-height // ws), -(-width // ws)
+
+    def partition(self, bev):
+        """[B, C, H, W] → tokens [B * nH * nW, ws * ws, C] (window-major, row-major inside a window) and the
+        validity [nH * nW, ws * ws] of each position (False on the padding)."""
+        b, c, h, w = bev.shape
+        ws = self.window_size
+        n_h, n_w = self.grid(h, w)
+        padded = F.pad(bev, (0, n_w * ws - w, 0, n_h * ws - h))
+        tokens = padded.view(b, c, n_h, ws, n_w, ws).permute(0, 2, 4, 3, 5, 1).reshape(b * n_h * n_w, ws * ws, c)
+        valid = torch.zeros(n_h * ws, n_w * ws, dtype=torch.bool, device=bev.device)
+        valid[:h, :w] = True
+        valid = valid.view(n_h, ws, n_w, ws).permute(0, 2, 1, 3).reshape(n_h * n_w, ws * ws)
+        return tokens, valid
+
+    def forward_windows(self, tokens, valid):
+        """tokens [N, ws * ws, C], valid [N, ws * ws] → decoded tokens [N, ws * ws, C]."""
+        n, length, c = tokens.shape
+        heads = self.num_heads
+        x = tokens + self.pos_embed
+        qkv = self.qkv(self.norm1(x)).view(n, length, 3, heads, c // heads).permute(2, 0, 3, 1, 4)
+        mask = None if bool(valid.all()) else valid.view(n, 1, 1, length)
+        attn = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)
+        x = x + self.proj(attn.transpose(1, 2).reshape(n, length, c))
+        return x + self.mlp(self.norm2(x))
+
+    def forward(self, bev):
+        b, c, h, w = bev.shape
+        ws = self.window_size
+        n_h, n_w = self.grid(h, w)
+        tokens, valid = self.partition(bev)
+        out = self.forward_windows(tokens, valid.repeat(b, 1))
+        out = out.view(b, n_h, n_w, ws, ws, c).permute(0, 5, 1, 3, 2, 4).reshape(b, c, n_h * ws, n_w * ws)
+        return out[:, :, :h, :w]
+
+
+class _SupportConvFn(torch.autograd.Function):
+    """y[s] = sum_k x_rows[index[s, k]] @ weight_k^T over the 9 taps, saving only x and the index (the gathered
+    neighbourhoods are rebuilt tap by tap in the backward pass, as a dense conv's im2col would be)."""
+
+    @staticmethod
+    def forward(ctx, x_rows, index, weight_taps):
+        out = x_rows.new_zeros(index.shape[0], weight_taps.shape[1])
+        for k in range(weight_taps.shape[0]):
+            out.addmm_(x_rows.index_select(0, index[:, k]), weight_taps[k].t())
+        ctx.save_for_backward(x_rows, index, weight_taps)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        x_rows, index, weight_taps = ctx.saved_tensors
+        grad_x = grad_w = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.zeros_like(x_rows)
+        if ctx.needs_input_grad[2]:
+            grad_w = torch.empty_like(weight_taps)
+        for k in range(weight_taps.shape[0]):
+            if grad_x is not None:
+                grad_x.index_add_(0, index[:, k], grad_out @ weight_taps[k])
+            if grad_w is not None:
+                grad_w[k] = grad_out.t() @ x_rows.index_select(0, index[:, k])
+        return grad_x, None, grad_w
+
+
+class SupportConv3x3(nn.Module):
+    """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU, evaluated on the support only.
+
+    Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. On the BEV map the
+    input is zero outside the cells the encoder output occupies, so the conv can be non-zero only on those cells
+    dilated by one (the support S). BatchNorm's training statistics over all B*H*W positions then follow from
+    the values on S and the count of the zeros elsewhere:
+        mean = sum_S y / N,   var = (sum_S (y - mean)^2 + (N - |S|) mean^2) / N,
+    and the running statistics are updated as BatchNorm2d would (unbiased variance, same momentum), so dense
+    and support evaluation give the same outputs at any cell of S, the same statistics and the same gradients.
+    Parameters are those of the dense block (`blocks.0.weight`, `blocks.1.*` in a state dict).
+    """
+
+    def __init__(self, dense_block):
+        super().__init__()
+        self.conv, self.bn = dense_block[0], dense_block[1]
+
+    @staticmethod
+    def support(bev):
+        """[B, H, W] bool: cells within one cell (3x3) of a cell with any non-zero channel."""
+        occupied = (bev != 0).any(dim=1, keepdim=True).to(bev.dtype)
+        return F.max_pool2d(occupied, 3, stride=1, padding=1)[:, 0] > 0
+
+    def forward(self, bev, cells):
+        """Outputs at `cells` [M, 3] (b, y, x), which must lie in the support; returns [M, C]."""
+        b, c, h, w = bev.shape
+        support = self.support(bev)
+        flat_support = support.view(-1)
+        sites = torch.nonzero(flat_support).squeeze(1)                   # b * H * W + y * W + x
+        # rows of a zero-padded, channels-last copy of the map: [B * (H + 2) * (W + 2), C]
+        rows = F.pad(bev, (1, 1, 1, 1)).permute(0, 2, 3, 1).reshape(-1, c)
+        sb, rem = sites // (h * w), sites % (h * w)
+        sy, sx = rem // w, rem % w
+        base = (sb * (h + 2) + sy) * (w + 2) + sx                        # top-left tap of the 3x3 window
+        taps = torch.tensor([dy * (w + 2) + dx for dy in range(3) for dx in range(3)], device=bev.device)
+        index = base.unsqueeze(1) + taps.unsqueeze(0)
+        weight = self.conv.weight                                        # [Cout, Cin, 3, 3]
+        weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
+        y = _SupportConvFn.apply(rows, index, weight_taps)               # [|S|, Cout]
+
+        bn = self.bn
+        total = b * h * w
+        if bn.training:
+            mean = y.sum(0) / total
+            var = (((y - mean) ** 2).sum(0) + (total - y.shape[0]) * mean ** 2) / total
+            with torch.no_grad():
+                bn.num_batches_tracked.add_(1)
+                momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+                bn.running_mean.mul_(1 - momentum).add_(momentum * mean.detach())
+                bn.running_var.mul_(1 - momentum).add_(momentum * var.detach() * total / max(total - 1, 1))
+        else:
+            mean, var = bn.running_mean, bn.running_var
+        # rows of y for the requested cells
+        position = torch.full((flat_support.numel(),), -1, dtype=torch.long, device=bev.device)
+        position[sites] = torch.arange(sites.numel(), device=bev.device)
+        want = position[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
+        if bool((want < 0).any()):
+            raise ValueError("SupportConv3x3: a requested cell lies outside the support of the BEV map")
+        out = (y[want] - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
+        return F.relu(out), y
 
 
 class BEVMAEDecoder(nn.Module):
-    """BEV map → decoder → features gathered at the masked cells → L points and one density per cell.
+    """BEV map → decoder → features gathered at the masked cells → L points and one density per cell."""
 
-    The heads are linear layers applied to the gathered cells only (equal to 1x1 convs, but cheaper).
-    """
-
-    def __init__(self, model_cfg, input_channels, **kwargs):
+    def __init__(self, model_cfg, input_channels, predict_coords=True, predict_density=True, **kwargs):
         super().__init__()
         self.model_cfg = model_cfg
         self.num_pred_points = model_cfg.get("NUM_PRED_POINTS", 20)
-        decoder_type = model_cfg.get("TYPE", "conv3x3")
-        if decoder_type != "conv3x3":
-            raise ValueError(f"MODEL.DECODER.TYPE {decoder_type!r} is not available; use conv3x3")
-        self.blocks = nn.Sequential(
-            nn.Conv2d(input_channels, input_channels, 3, padding=1, bias=False),
-            nn.BatchNorm2d(input_channels),
-            nn.ReLU(),
-        )
-        self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points)
-        self.density_head = nn.Linear(input_channels, 1)
+        self.decoder_type = model_cfg.get("TYPE", "conv3x3")
+        self.sparse = bool(model_cfg.get("SPARSE", False))
+        if self.decoder_type == "conv3x3":
+            self.blocks = nn.Sequential(
+                nn.Conv2d(input_channels, input_channels, 3, padding=1, bias=False),
+                nn.BatchNorm2d(input_channels),
+                nn.ReLU(),
+            )
+        elif self.decoder_type == "resblock":
+            self.blocks = ResBlock(input_channels)
+        elif self.decoder_type == "transformer":
+            self.blocks = WindowTransformerBlock(input_channels, window_size=int(model_cfg.get("WINDOW_SIZE", 8)),
+                                                 num_heads=int(model_cfg.get("NUM_HEADS", 8)),
+                                                 mlp_ratio=float(model_cfg.get("MLP_RATIO", 4.0)))
+        else:
+            raise ValueError(f"MODEL.DECODER.TYPE {self.decoder_type!r}: use one of {list(DECODER_TYPES)}")
+        if self.sparse and self.decoder_type != "conv3x3":
+            raise ValueError("MODEL.DECODER.SPARSE applies to TYPE conv3x3 only")
+        if not (predict_coords or predict_density):
+            raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
+        self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
+        self.density_head = nn.Linear(input_channels, 1) if predict_density else None
+
+    def _cell_features(self, bev, cells):
+        """Decoded features [M, C] at `cells` (b, y, x) and a tensor whose `sum() * 0` keeps every decoder
+        parameter in the graph."""
+        if self.sparse:
+            feats, support_out = SupportConv3x3(self.blocks)(bev, cells)
+            return feats, support_out
+        if self.decoder_type == "transformer":
+            return self._window_features(bev, cells)
+        out = self.blocks(bev)
+        return out[cells[:, 0], :, cells[:, 1], cells[:, 2]], out
+
+    def _window_features(self, bev, cells):
+        block = self.blocks
+        b, c, h, w = bev.shape
+        ws = block.window_size
+        n_h, n_w = block.grid(h, w)
+        tokens, valid = block.partition(bev)
+        window = (cells[:, 0] * n_h + cells[:, 1] // ws) * n_w + cells[:, 2] // ws
+        used, slot = torch.unique(window, return_inverse=True)
+        if used.numel() == 0:  # still run one window, so the parameters stay in the graph
+            used = torch.zeros(1, dtype=torch.long, device=bev.device)
+        out = block.forward_windows(tokens[used], valid[used % (n_h * n_w)])
+        position = (cells[:, 1] % ws) * ws + cells[:, 2] % ws
+        return out[slot, position], out
 
     def forward(self, batch_dict):
-        bev = self.blocks(batch_dict["spatial_features"])
         cells = batch_dict["bev_mask_cells"].long()  # (b, cell_y, cell_x)
-        feats = bev[cells[:, 0], :, cells[:, 1], cells[:, 2]]
-        batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
-        batch_dict["bevmae_pred_density"] = self.density_head(feats).squeeze(1)
+        feats, decoded = self._cell_features(batch_dict["spatial_features"], cells)
+        if self.coord_head is not None:
+            batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
+        if self.density_head is not None:
+            batch_dict["bevmae_pred_density"] = self.density_head(feats).squeeze(1)
         # Keeps every decoder parameter in the graph when a batch has no masked cell.
-        batch_dict["bevmae_zero"] = bev.sum() * 0.0
+        batch_dict["bevmae_zero"] = decoded.sum() * 0.0
         return batch_dict
+
+
+def num_parameters(module):
+    return sum(p.numel() for p in module.parameters())
+
+
+__all__ = ["BEVMAEDecoder", "ResBlock", "WindowTransformerBlock", "SupportConv3x3", "DECODER_TYPES",
+           "num_parameters", "math"]

@@ -1,0 +1,94 @@
+"""Faults during real training runs: bad scans, NaN points, non-finite losses, a dead rank."""
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pcdet_bevmae.demo.scene import write_folder
+
+REPO = Path(__file__).resolve().parents[1]
+CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
+
+
+def folder_cmd(out_dir, data, *extra, epochs=1, prefix=None, sets=()):
+    cmd = prefix or [sys.executable, str(REPO / "tools" / "train.py")]
+    return cmd + ["--cfg_file", str(CFG), "--workers", "0", "--epochs", str(epochs), "--output_dir", str(out_dir),
+                  "--no_progress", "--batch_size", "2", *extra, "--set", "DATA_CONFIG.DATASET", "FolderDataset",
+                  "DATA_CONFIG.DATA_PATH", str(data), "DATA_CONFIG.SAMPLED_INTERVAL.train", "1",
+                  "DATA_CONFIG.POINT_CLOUD_RANGE", "[-12.8,-12.8,-2,12.8,12.8,4]", *sets]
+
+
+def env():
+    return dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1",
+                PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+
+
+def run(cmd, expect_ok=True):
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=600)
+    out = proc.stdout + proc.stderr
+    assert (proc.returncode == 0) == expect_ok, out[-4000:]
+    return out
+
+
+@pytest.fixture
+def scans(tmp_path):
+    folder = tmp_path / "scans"
+    write_folder(folder, num_frames=12, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
+    return folder
+
+
+def test_a_few_bad_scans_are_replaced_and_counted(tmp_path, scans):
+    (scans / "000003.bin").write_bytes(b"\x00" * 13)  # not a multiple of 5 float32 columns
+    points = np.fromfile(scans / "000005.bin", dtype=np.float32).reshape(-1, 5)
+    points[:7, 0] = np.nan
+    points[7:9, 2] = np.inf
+    points.tofile(scans / "000005.bin")
+    log = run(folder_cmd(tmp_path / "run", scans))
+    assert "bad sample replaced" in log and "000003.bin" in log
+    assert "bad samples 1," in log  # exactly one of the 12 scans
+    dropped = int(re.search(r"NaN / inf points dropped (\d+)", log).group(1))
+    assert dropped > 0 and dropped % 9 == 0  # 9 per read of that scan (a replacement may read it twice)
+
+
+def test_too_many_bad_scans_stop_the_run_naming_them(tmp_path, scans):
+    for name in ("000001.bin", "000004.bin"):
+        (scans / name).write_bytes(b"")
+    log = run(folder_cmd(tmp_path / "run", scans), expect_ok=False)
+    assert "more than 10%" in log and "000001.bin" in log and "MAX_BAD_SAMPLE_FRACTION" in log
+
+
+def test_non_finite_losses_skip_steps_then_stop(tmp_path, scans):
+    sets = ["OPTIMIZATION.OPTIMIZER", "sgd", "OPTIMIZATION.LR", "1e30", "OPTIMIZATION.GRAD_NORM_CLIP", str(10 ** 30)]
+    log = run(folder_cmd(tmp_path / "run", scans, "--batch_size", "1", sets=sets), expect_ok=False)
+    assert "non-finite loss" in log and "step skipped" in log
+    assert "5 non-finite losses in a row" in log
+
+
+def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, scans):
+    script = [str(REPO / "tools" / "scripts" / "dist_train.sh"), "2"]
+    out = tmp_path / "run"
+    proc = subprocess.Popen(folder_cmd(out, scans, "--dist_timeout", "60", epochs=50, prefix=script),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env(), start_new_session=True)
+    try:
+        deadline = time.time() + 240
+        while not (out / "ckpt" / "checkpoint_epoch_1.pth").exists():
+            assert proc.poll() is None and time.time() < deadline, "training did not start"
+            time.sleep(0.2)
+        workers = [int(p) for p in subprocess.run(["pgrep", "-f", f"train.py.*--output_dir {out} "],
+                                                  capture_output=True, text=True).stdout.split()]
+        workers = [p for p in workers if p != proc.pid]
+        assert len(workers) >= 2
+        killed_at = time.time()
+        os.kill(max(workers), signal.SIGKILL)
+        proc.wait(timeout=120)
+        assert proc.returncode != 0
+        assert time.time() - killed_at < 120
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
