@@ -2,9 +2,10 @@
 
 - `_BASE_CONFIG_` is merged first, at any nesting level; dicts merge recursively, every other value
   (lists included) replaces the base value wholesale.
-- `_BASE_CONFIG_` paths are tried relative to the including file, then the working directory, then each
-  folder above the including file, so a config runs from the repo root and from `tools/` alike, and stays
-  loadable by OpenPCDet's own `cfg_from_yaml_file` started from the repo root.
+- `_BASE_CONFIG_` paths are tried relative to the including file's folder and each folder above it, then the
+  working directory. So `cfgs/dataset_configs/x.yaml` in `cfgs/waymo/y.yaml` finds the repo's own file from
+  the repo root and from `tools/` alike (and OpenPCDet's stock configs find theirs under OpenPCDet/tools),
+  while OpenPCDet's own `cfg_from_yaml_file`, started from the repo root, loads the same files.
 - `--set A.B.C VALUE ...` overrides existing keys with literal values.
 """
 import ast
@@ -24,14 +25,14 @@ def _resolve_base(base, including_file):
         candidates = [base]
     else:
         here = Path(including_file).resolve().parent if including_file else Path.cwd()
-        candidates = [here / base, Path.cwd() / base] + [parent / base for parent in here.parents]
+        candidates = [here / base] + [parent / base for parent in here.parents] + [Path.cwd() / base]
     for candidate in candidates:
         if candidate.is_file():
             return candidate
     raise ConfigError(
         f"_BASE_CONFIG_ '{base}' (in {including_file}) not found; tried: "
-        + ", ".join(str(c) for c in candidates[:3])
-        + " and the folders above. Give the path relative to the including file or the repo root."
+        + f"{candidates[0]}, the folders above it, {candidates[-1]}. Give the path relative to the including "
+        "file or the repo root."
     )
 
 

@@ -57,7 +57,9 @@ def test_nested_base_config_at_a_sub_level(tmp_path, monkeypatch):
     assert cfg.MODEL.NAME == "m" and "RANGE" not in cfg
 
 
-def test_base_resolution_order_file_then_cwd_then_folders_above(tmp_path, monkeypatch):
+def test_base_resolution_order_file_then_folders_above_then_cwd(tmp_path, monkeypatch):
+    """The folders above the file come before the CWD: a stock OpenPCDet config run from this repo's root must
+    find OpenPCDet's cfgs/dataset_configs, not this repo's files of the same name."""
     project = tmp_path / "project"
     child = write_yaml(project / "cfgs" / "group" / "child.yaml", {"_BASE_CONFIG_": "base.yaml", "OWN": 1})
     next_to_file = write_yaml(project / "cfgs" / "group" / "base.yaml", {"WHERE": "next to the file"})
@@ -67,10 +69,10 @@ def test_base_resolution_order_file_then_cwd_then_folders_above(tmp_path, monkey
 
     assert cfg_from_yaml_file(child).WHERE == "next to the file"
     next_to_file.unlink()
-    assert cfg_from_yaml_file(child).WHERE == "cwd"          # CWD before the folders above
-    in_cwd.unlink()
-    assert cfg_from_yaml_file(child).WHERE == "folder above"
+    assert cfg_from_yaml_file(child).WHERE == "folder above"  # the folders above before the CWD
     (project / "base.yaml").unlink()
+    assert cfg_from_yaml_file(child).WHERE == "cwd"
+    in_cwd.unlink()
     with pytest.raises(ConfigError, match="base.yaml"):
         cfg_from_yaml_file(child)
 

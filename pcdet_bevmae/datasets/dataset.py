@@ -88,8 +88,10 @@ class PretrainDataset(torch_data.Dataset):
         return collate_batch(batch_list)
 
 
-_CONCAT = ("voxels", "voxel_num_points", "voxel_masked", "bev_mask_points", "bev_mask_density")
-_WITH_BATCH_INDEX = ("points", "voxel_coords", "bev_mask_cells")
+_CONCAT = ("voxels", "voxel_num_points", "voxel_masked", "bev_mask_points", "bev_mask_density", "voxel_mask_points")
+_WITH_BATCH_INDEX = ("points", "voxel_coords", "bev_mask_cells", "voxel_mask_coords")
+# per-point row indices into a ragged per-sample table, offset by the rows of the samples before
+_ROW_OF = {"bev_mask_point_cell": "bev_mask_cells", "voxel_mask_point_voxel": "voxel_mask_coords"}
 _AS_LIST = ("bad_samples", "frame_id", "metadata")
 
 
@@ -106,8 +108,8 @@ def collate_batch(batch_list):
             ret[key] = np.concatenate(vals, axis=0)
         elif key in _WITH_BATCH_INDEX:
             ret[key] = np.concatenate([np.pad(v, ((0, 0), (1, 0)), constant_values=i) for i, v in enumerate(vals)])
-        elif key == "bev_mask_point_cell":
-            offsets = np.cumsum([0] + [len(c) for c in data["bev_mask_cells"]])
+        elif key in _ROW_OF:
+            offsets = np.cumsum([0] + [len(c) for c in data[_ROW_OF[key]]])
             ret[key] = np.concatenate([v.astype(np.int64) + offsets[i] for i, v in enumerate(vals)])
         elif key == "gt_boxes":
             width = max(v.shape[1] for v in vals)

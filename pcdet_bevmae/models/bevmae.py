@@ -25,10 +25,10 @@ class BEVMAE(nn.Module):
         self.dataset = dataset
         self.class_names = getattr(dataset, "class_names", None)
         self.register_buffer("global_step", torch.LongTensor(1).zero_())
-        self.module_list = self.build_networks()
         loss_cfg = model_cfg.get("LOSS", {})
         self.w_coord = float(loss_cfg.get("W_COORD", 1.0))
         self.w_density = float(loss_cfg.get("W_DENSITY", 1.0))
+        self.module_list = self.build_networks()
 
     def update_global_step(self):
         self.global_step += 1
@@ -76,7 +76,9 @@ class BEVMAE(nn.Module):
         return module
 
     def build_bevmae_decoder(self, info):
-        return self._build("bevmae_decoder", input_channels=info["num_bev_features"])
+        # A term whose weight is 0 is switched off: its head is not built and its loss not computed.
+        return self._build("bevmae_decoder", input_channels=info["num_bev_features"],
+                           predict_coords=self.w_coord > 0, predict_density=self.w_density > 0)
 
     def forward(self, batch_dict):
         for module in self.module_list:
@@ -85,7 +87,7 @@ class BEVMAE(nn.Module):
             loss, tb_dict, disp_dict = self.get_training_loss(batch_dict)
             return {"loss": loss}, tb_dict, disp_dict
         pred_dicts = {key: batch_dict[key] for key in
-                      ("bevmae_pred_points", "bevmae_pred_density", "bev_mask_cells")}
+                      ("bevmae_pred_points", "bevmae_pred_density", "bev_mask_cells") if key in batch_dict}
         return pred_dicts, {}
 
     @staticmethod
@@ -99,9 +101,9 @@ class BEVMAE(nn.Module):
         return num_cells * dist.get_world_size() / max(total.item(), 1.0)
 
     def get_training_loss(self, batch_dict):
-        pred_points = batch_dict["bevmae_pred_points"]
-        num_cells = pred_points.shape[0]
-        scale = self._cross_rank_scale(num_cells, pred_points.device)
+        num_cells = int(batch_dict["bev_mask_cells"].shape[0])
+        device = batch_dict["bevmae_zero"].device
+        scale = self._cross_rank_scale(num_cells, device)
         tb_dict = {"num_masked_cells": float(num_cells),
                    "num_target_points": float(batch_dict["bev_mask_points"].shape[0])}
         if num_cells == 0:
@@ -109,8 +111,16 @@ class BEVMAE(nn.Module):
             zero = batch_dict["bevmae_zero"] + sum(p.sum() for p in self.parameters()) * 0.0
             tb_dict.update(loss_coord=0.0, loss_density=0.0)
             return zero, tb_dict, {}
-        loss_coord = masked_chamfer(pred_points, batch_dict["bev_mask_points"], batch_dict["bev_mask_point_cell"])
-        loss_density = density_loss(batch_dict["bevmae_pred_density"], batch_dict["bev_mask_density"])
-        loss = scale * (self.w_coord * loss_coord + self.w_density * loss_density) + batch_dict["bevmae_zero"]
-        tb_dict.update(loss_coord=loss_coord.item(), loss_density=loss_density.item())
+        loss = batch_dict["bevmae_zero"]
+        loss_coord = loss_density = 0.0
+        if self.w_coord > 0:
+            loss_coord = masked_chamfer(batch_dict["bevmae_pred_points"], batch_dict["bev_mask_points"],
+                                        batch_dict["bev_mask_point_cell"])
+            loss = loss + scale * self.w_coord * loss_coord
+            loss_coord = loss_coord.item()
+        if self.w_density > 0:
+            loss_density = density_loss(batch_dict["bevmae_pred_density"], batch_dict["bev_mask_density"])
+            loss = loss + scale * self.w_density * loss_density
+            loss_density = loss_density.item()
+        tb_dict.update(loss_coord=loss_coord, loss_density=loss_density)
         return loss, tb_dict, {}

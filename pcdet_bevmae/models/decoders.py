@@ -3,7 +3,7 @@
 `MODEL.DECODER.TYPE` picks the block run on the BEV map (method.md §3, the paper's decoder table):
 
 - `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE: True` the same conv and the
-  same BatchNorm are computed only on the cells where the conv's output can be non-zero (see `SupportConv3x3`);
+  same BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`);
   outputs, statistics and gradients equal the dense version's.
 - `resblock`: a ResNet basic block: conv3x3-BN-ReLU-conv3x3-BN, plus the input, then ReLU.
 - `transformer`: one pre-norm transformer block (multi-head self-attention, then an MLP, each with a residual)
@@ -15,8 +15,6 @@ Whatever the type, `self.blocks(bev)` maps the whole [B, C, H, W] map to the dec
 the tests), and the heads are linear layers applied to the masked cells only (equal to 1x1 convs, but cheaper).
 A head whose loss weight is 0 is not built, so nothing is computed for it and no parameter goes unused.
 """
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -127,66 +125,53 @@ class _SupportConvFn(torch.autograd.Function):
         return grad_x, None, grad_w
 
 
-class SupportConv3x3(nn.Module):
-    """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU, evaluated on the support only.
+def support_conv3x3(block, bev, cells):
+    """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU of `block` (the conv3x3 decoder's Sequential),
+    evaluated on the support only; returns the outputs [M, C] at `cells` [M, 3] (b, y, x) and the conv values on
+    the support (for the keep-in-graph term).
 
     Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. On the BEV map the
-    input is zero outside the cells the encoder output occupies, so the conv can be non-zero only on those cells
-    dilated by one (the support S). BatchNorm's training statistics over all B*H*W positions then follow from
-    the values on S and the count of the zeros elsewhere:
+    input is zero outside the cells the encoder output occupies, so the conv can be non-zero only on the
+    non-zero cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions
+    follow from the values on S and the count of zeros elsewhere:
         mean = sum_S y / N,   var = (sum_S (y - mean)^2 + (N - |S|) mean^2) / N,
-    and the running statistics are updated as BatchNorm2d would (unbiased variance, same momentum), so dense
-    and support evaluation give the same outputs at any cell of S, the same statistics and the same gradients.
-    Parameters are those of the dense block (`blocks.0.weight`, `blocks.1.*` in a state dict).
+    and the running statistics are updated as BatchNorm2d does (unbiased variance, same momentum). Dense and
+    support evaluation therefore give the same outputs at every cell, the same statistics and the same
+    gradients; a requested cell outside S has conv value 0, as in the dense map.
     """
+    conv, bn = block[0], block[1]
+    b, c, h, w = bev.shape
+    occupied = (bev != 0).any(dim=1, keepdim=True).to(bev.dtype)
+    flat_support = (F.max_pool2d(occupied, 3, stride=1, padding=1) > 0).view(-1)
+    sites = torch.nonzero(flat_support).squeeze(1)                       # b * H * W + y * W + x
+    # rows of a zero-padded, channels-last copy of the map: [B * (H + 2) * (W + 2), C]
+    rows = F.pad(bev, (1, 1, 1, 1)).permute(0, 2, 3, 1).reshape(-1, c)
+    sb, rem = sites // (h * w), sites % (h * w)
+    base = (sb * (h + 2) + rem // w) * (w + 2) + rem % w                 # top-left tap of the 3x3 window
+    taps = torch.tensor([dy * (w + 2) + dx for dy in range(3) for dx in range(3)], device=bev.device)
+    index = base.unsqueeze(1) + taps.unsqueeze(0)
+    weight = conv.weight                                                 # [Cout, Cin, 3, 3]
+    weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
+    y = _SupportConvFn.apply(rows, index, weight_taps)                   # [|S|, Cout]
 
-    def __init__(self, dense_block):
-        super().__init__()
-        self.conv, self.bn = dense_block[0], dense_block[1]
-
-    @staticmethod
-    def support(bev):
-        """[B, H, W] bool: cells within one cell (3x3) of a cell with any non-zero channel."""
-        occupied = (bev != 0).any(dim=1, keepdim=True).to(bev.dtype)
-        return F.max_pool2d(occupied, 3, stride=1, padding=1)[:, 0] > 0
-
-    def forward(self, bev, cells):
-        """Outputs at `cells` [M, 3] (b, y, x), which must lie in the support; returns [M, C]."""
-        b, c, h, w = bev.shape
-        support = self.support(bev)
-        flat_support = support.view(-1)
-        sites = torch.nonzero(flat_support).squeeze(1)                   # b * H * W + y * W + x
-        # rows of a zero-padded, channels-last copy of the map: [B * (H + 2) * (W + 2), C]
-        rows = F.pad(bev, (1, 1, 1, 1)).permute(0, 2, 3, 1).reshape(-1, c)
-        sb, rem = sites // (h * w), sites % (h * w)
-        sy, sx = rem // w, rem % w
-        base = (sb * (h + 2) + sy) * (w + 2) + sx                        # top-left tap of the 3x3 window
-        taps = torch.tensor([dy * (w + 2) + dx for dy in range(3) for dx in range(3)], device=bev.device)
-        index = base.unsqueeze(1) + taps.unsqueeze(0)
-        weight = self.conv.weight                                        # [Cout, Cin, 3, 3]
-        weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
-        y = _SupportConvFn.apply(rows, index, weight_taps)               # [|S|, Cout]
-
-        bn = self.bn
-        total = b * h * w
-        if bn.training:
-            mean = y.sum(0) / total
-            var = (((y - mean) ** 2).sum(0) + (total - y.shape[0]) * mean ** 2) / total
+    total = b * h * w
+    if bn.training:
+        mean = y.sum(0) / total
+        var = (((y - mean) ** 2).sum(0) + (total - y.shape[0]) * mean ** 2) / total
+        if bn.track_running_stats:
             with torch.no_grad():
                 bn.num_batches_tracked.add_(1)
                 momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-                bn.running_mean.mul_(1 - momentum).add_(momentum * mean.detach())
-                bn.running_var.mul_(1 - momentum).add_(momentum * var.detach() * total / max(total - 1, 1))
-        else:
-            mean, var = bn.running_mean, bn.running_var
-        # rows of y for the requested cells
-        position = torch.full((flat_support.numel(),), -1, dtype=torch.long, device=bev.device)
-        position[sites] = torch.arange(sites.numel(), device=bev.device)
-        want = position[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
-        if bool((want < 0).any()):
-            raise ValueError("SupportConv3x3: a requested cell lies outside the support of the BEV map")
-        out = (y[want] - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
-        return F.relu(out), y
+                bn.running_mean.mul_(1 - momentum).add_(momentum * mean)
+                bn.running_var.mul_(1 - momentum).add_(momentum * var * total / max(total - 1, 1))
+    else:
+        mean, var = bn.running_mean, bn.running_var
+    position = torch.full((flat_support.numel(),), sites.numel(), dtype=torch.long, device=bev.device)
+    position[sites] = torch.arange(sites.numel(), device=bev.device)
+    want = position[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
+    y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]           # the extra row: conv value 0
+    out = (y_cells - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
+    return F.relu(out), y
 
 
 class BEVMAEDecoder(nn.Module):
@@ -223,8 +208,7 @@ class BEVMAEDecoder(nn.Module):
         """Decoded features [M, C] at `cells` (b, y, x) and a tensor whose `sum() * 0` keeps every decoder
         parameter in the graph."""
         if self.sparse:
-            feats, support_out = SupportConv3x3(self.blocks)(bev, cells)
-            return feats, support_out
+            return support_conv3x3(self.blocks, bev, cells)
         if self.decoder_type == "transformer":
             return self._window_features(bev, cells)
         out = self.blocks(bev)
@@ -256,9 +240,3 @@ class BEVMAEDecoder(nn.Module):
         return batch_dict
 
 
-def num_parameters(module):
-    return sum(p.numel() for p in module.parameters())
-
-
-__all__ = ["BEVMAEDecoder", "ResBlock", "WindowTransformerBlock", "SupportConv3x3", "DECODER_TYPES",
-           "num_parameters", "math"]

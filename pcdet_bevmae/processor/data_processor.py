@@ -9,6 +9,7 @@ import numpy as np
 
 from .bev_masking import bev_mae_masking
 from .sample_rng import STREAM_SHUFFLE, sample_rng
+from .voxel_masking import voxel_mae_masking
 
 
 def mask_points_by_range(points, limit_range):
@@ -56,7 +57,7 @@ class DataProcessor:
             if not hasattr(self, cur_cfg.NAME):
                 raise ValueError(f"DATA_PROCESSOR step {cur_cfg.NAME!r} is unknown; known: "
                                  "mask_points_and_boxes_outside_range, shuffle_points, "
-                                 "transform_points_to_voxels, bev_mae_masking")
+                                 "transform_points_to_voxels, bev_mae_masking, voxel_mae_masking")
             self.data_processor_queue.append(getattr(self, cur_cfg.NAME)(config=cur_cfg))
 
     def mask_points_and_boxes_outside_range(self, data_dict=None, config=None):
@@ -95,6 +96,9 @@ class DataProcessor:
 
     def bev_mae_masking(self, data_dict=None, config=None):
         return bev_mae_masking(self, data_dict=data_dict, config=config)
+
+    def voxel_mae_masking(self, data_dict=None, config=None):
+        return voxel_mae_masking(self, data_dict=data_dict, config=config)
 
     def forward(self, data_dict):
         for cur_processor in self.data_processor_queue:
