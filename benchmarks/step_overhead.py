@@ -44,18 +44,11 @@ def parse_args():
     return parser.parse_args()
 
 
-def rss_bytes():
+def proc_status_bytes(field):
+    """A memory figure of this process from /proc/self/status: VmRSS (now) or VmHWM (peak)."""
     with open("/proc/self/status") as f:
         for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    return 0
-
-
-def peak_rss_bytes():
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmHWM:"):
+            if line.startswith(field + ":"):
                 return int(line.split()[1]) * 1024
     return 0
 
@@ -83,14 +76,14 @@ class Meter:
             base = torch.cuda.memory_allocated()
         else:
             reset_peak_rss()
-            base = rss_bytes()
+            base = proc_status_bytes("VmRSS")
         start = time.perf_counter()
         fn()
         if self.device.type == "cuda":
             torch.cuda.synchronize()
             peak = torch.cuda.max_memory_allocated() - base
         else:
-            peak = peak_rss_bytes() - base
+            peak = proc_status_bytes("VmHWM") - base
         return time.perf_counter() - start, peak
 
 

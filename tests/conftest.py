@@ -83,3 +83,21 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
+
+
+class DetectorDataset:
+    """The attributes a detector (Detector3DTemplate / BEVMAE) reads from its dataset, from a config alone."""
+
+    def __init__(self, cfg):
+        from types import SimpleNamespace
+
+        from pcdet_bevmae.transfer import grid_of
+
+        data = cfg.DATA_CONFIG
+        self.class_names = list(cfg.CLASS_NAMES)
+        self.dataset_cfg = data
+        self.point_cloud_range, self.voxel_size, self.grid_size = grid_of(data)
+        self.point_feature_encoder = SimpleNamespace(
+            num_point_features=len(data.POINT_FEATURE_ENCODING.used_feature_list))
+        self.depth_downsample_factor = None
+        self.training = False

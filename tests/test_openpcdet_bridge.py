@@ -51,6 +51,7 @@ except finetune.FineTuneError as err:  # pcdet installed without its source tree
 sys.path.insert(0, str(OPC_TOOLS))  # OpenPCDet's train_utils live in tools/
 from train_utils.optimization import build_optimizer, build_scheduler  # noqa: E402
 from train_utils.train_utils import train_model  # noqa: E402
+from conftest import DetectorDataset  # noqa: E402
 
 TINY_RANGE = "[-9.6,-9.6,-2,9.6,9.6,4]"
 TINY_RANGE_NUS = "[-9.6,-9.6,-5,9.6,9.6,3]"
@@ -67,26 +68,7 @@ TARGETS = {
 }
 
 
-class _Encoder:
-    def __init__(self, n):
-        self.num_point_features = n
-
-
-class FakeDataset:
-    """The attributes Detector3DTemplate / BEVMAE read from a dataset, from a data config."""
-
-    def __init__(self, cfg):
-        data = cfg.DATA_CONFIG
-        self.class_names = list(cfg.CLASS_NAMES)
-        self.dataset_cfg = data
-        self.point_cloud_range = np.array(data.POINT_CLOUD_RANGE, dtype=np.float32)
-        self.point_feature_encoder = _Encoder(len(data.POINT_FEATURE_ENCODING.used_feature_list))
-        vox = [s for s in data.DATA_PROCESSOR if s.NAME == "transform_points_to_voxels"][-1]
-        self.voxel_size = vox.VOXEL_SIZE
-        self.grid_size = np.round((self.point_cloud_range[3:] - self.point_cloud_range[:3])
-                                  / np.array(vox.VOXEL_SIZE)).astype(np.int64)
-        self.depth_downsample_factor = None
-        self.training = False
+FakeDataset = DetectorDataset
 
 
 def opc_cfg(cfg_file, cwd, set_cfgs=()):

@@ -25,6 +25,8 @@ from pcdet_bevmae.transfer import (
     input_channel_order, load_encoder_weights, plan_transfer, spconv_weight_keys,
 )
 
+from conftest import DetectorDataset  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 TOOLS = REPO / "tools"
 HAVE_PCDET = openpcdet.available()
@@ -44,25 +46,7 @@ def table_fingerprint(state):
     return len(lines), hashlib.sha256(("\n".join(lines) + "\n").encode()).hexdigest()[:16]
 
 
-class _Encoder:
-    def __init__(self, n):
-        self.num_point_features = n
-
-
-class FakeDataset:
-    """What a detector reads from its dataset, computed from a data config."""
-
-    def __init__(self, cfg):
-        data = cfg.DATA_CONFIG
-        self.class_names = list(cfg.CLASS_NAMES)
-        self.dataset_cfg = data
-        self.point_cloud_range = np.array(data.POINT_CLOUD_RANGE, dtype=np.float32)
-        self.point_feature_encoder = _Encoder(len(data.POINT_FEATURE_ENCODING.used_feature_list))
-        vox = [s for s in data.DATA_PROCESSOR if s.NAME == "transform_points_to_voxels"][-1]
-        self.voxel_size = vox.VOXEL_SIZE
-        self.grid_size = np.round((self.point_cloud_range[3:] - self.point_cloud_range[:3])
-                                  / np.array(vox.VOXEL_SIZE, dtype=np.float32)).astype(np.int64)
-        self.depth_downsample_factor = None
+FakeDataset = DetectorDataset
 
 
 def pretrain_model(cfg_rel, seed=0):

@@ -1,0 +1,162 @@
+"""OpenPCDet's nuScenes layout, read without labels, with multi-sweep merging.
+
+DATA_PATH/VERSION holds the info files named by INFO_PATH (`nuscenes_infos_10sweeps_{train,val}.pkl`, written
+by OpenPCDet or by `tools/create_infos.py nuscenes`) and the scans they point to, relative to that folder:
+`samples/LIDAR_TOP/*.pcd.bin` and `sweeps/LIDAR_TOP/*.pcd.bin`, float32 x, y, z, intensity (0-255), ring.
+
+A sample is the key frame (time lag 0, every point kept) plus MAX_SWEEPS - 1 of the info's sweeps, each with the
+points within 1 m of the sensor in x and y removed, its xyz moved into the key frame's lidar frame by the
+sweep's `transform_matrix` (None: already there) and a 5th column holding its `time_lag` in seconds. With
+MAX_SWEEPS below the number of sweeps + 1, a random subset is taken (as OpenPCDet does), drawn from the
+sample's own random stream so that a run repeats exactly. A missing sweep file is skipped and counted; a
+missing or unreadable key frame makes the sample bad (it is replaced).
+"""
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError
+from ..processor.sample_rng import RNG_KEY, make_rng_key, sample_rng
+from .dataset import PretrainDataset
+from .io import load_scan
+
+# Random stream of the sweep subset (the streams in processor/sample_rng.py are 0-3).
+STREAM_SWEEPS = 101
+EGO_RADIUS = 1.0
+NUM_BIN_COLUMNS = 5  # x, y, z, intensity, ring
+MERGED_COLUMNS = ("x", "y", "z", "intensity", "timestamp")
+SWEEP_CHECK_INFOS = 20
+
+
+def remove_ego_points(points, radius=EGO_RADIUS):
+    """Drop points with |x| < radius and |y| < radius (the ego vehicle's own returns)."""
+    keep = ~((np.abs(points[:, 0]) < radius) & (np.abs(points[:, 1]) < radius))
+    return points[keep]
+
+
+def transform_points(xyz, matrix):
+    """xyz [N, 3] through a 4x4 homogeneous transform (computed in float64, returned as float32)."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    return (xyz.astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]).astype(np.float32)
+
+
+def choose_sweeps(num_sweeps, max_sweeps, rng):
+    """Indices of the sweeps merged with the key frame: all of them when MAX_SWEEPS - 1 covers the list, else a
+    random subset without replacement (ascending, nearest first as the infos list them)."""
+    wanted = max_sweeps - 1
+    if wanted >= num_sweeps:
+        return np.arange(num_sweeps)
+    return np.sort(rng.choice(num_sweeps, wanted, replace=False))
+
+
+class NuScenesDataset(PretrainDataset):
+    # get_sample accepts the sample's random generator (CombinedDataset passes its own).
+    takes_sample_rng = True
+
+    def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
+        super().__init__(dataset_cfg, class_names, training, root_path, logger)
+        self.version = dataset_cfg.get("VERSION", "v1.0-trainval")
+        self.data_root = self.root_path / self.version
+        self.max_sweeps = int(dataset_cfg.get("MAX_SWEEPS", 1))
+        if self.max_sweeps < 1:
+            raise ConfigError(f"DATA_CONFIG.MAX_SWEEPS = {self.max_sweeps}: at least 1 (the key frame)")
+        src = list(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
+        unknown = [name for name in src if name not in MERGED_COLUMNS]
+        if unknown:
+            raise ConfigError(f"DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: {unknown} are not nuScenes "
+                              f"features; the merged sweeps give {list(MERGED_COLUMNS)}")
+        self.columns = np.array([MERGED_COLUMNS.index(name) for name in src])
+        if dataset_cfg.get("BALANCED_RESAMPLING", False) and logger is not None:
+            logger.warning("DATA_CONFIG.BALANCED_RESAMPLING is ignored: class-balanced resampling needs labels; "
+                           "pre-training sees every frame once per epoch")
+
+        self.infos = self._load_infos(dataset_cfg.INFO_PATH[self.mode])
+        interval = dataset_cfg.get("SAMPLED_INTERVAL", {}).get(self.mode, 1)
+        self.infos = self.infos[::interval]
+        if not self.infos:
+            raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}")
+        self.missing_sweeps = 0
+        self._epoch = 0
+        available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
+        if logger is not None:
+            logger.info(f"nuScenes {self.version} {self.mode}: {len(self.infos)} frames (every {interval}th), "
+                        f"key frame + {min(self.max_sweeps, available) - 1} sweeps each")
+            if self.max_sweeps > available:
+                logger.warning(f"DATA_CONFIG.MAX_SWEEPS = {self.max_sweeps} but some infos list only "
+                               f"{available - 1} sweeps: those frames merge all they have")
+            self._check_sweep_files(logger)
+
+    def _load_infos(self, names):
+        infos = []
+        for name in names:
+            path = self.data_root / name
+            if not path.is_file():
+                raise FileNotFoundError(
+                    f"{path} not found: DATA_CONFIG.DATA_PATH/VERSION must hold the info files of INFO_PATH; build "
+                    f"them with `python tools/create_infos.py nuscenes --root {self.root_path} "
+                    f"--version {self.version}`")
+            try:
+                with open(path, "rb") as f:
+                    loaded = pickle.load(f)
+            except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as err:
+                raise ValueError(f"{path}: unreadable info file ({type(err).__name__}: {err}); re-create it") \
+                    from err
+            if not isinstance(loaded, list) or (loaded and "lidar_path" not in loaded[0]):
+                raise ValueError(f"{path}: not a list of nuScenes infos (no 'lidar_path'); re-create it")
+            infos.extend(loaded)
+        return infos
+
+    def _check_sweep_files(self, logger):
+        """Warn up front when the sweep files the infos name are not on disk (a partial download)."""
+        picks = np.linspace(0, len(self.infos) - 1, min(SWEEP_CHECK_INFOS, len(self.infos))).astype(int)
+        paths = {sweep["lidar_path"] for i in picks for sweep in self.infos[i].get("sweeps", [])[:self.max_sweeps - 1]}
+        missing = sorted(p for p in paths if not (self.data_root / p).is_file())
+        if missing:
+            logger.warning(f"{len(missing)} of {len(paths)} sweep files named by {len(picks)} sampled infos are "
+                           f"missing (e.g. {self.data_root / missing[0]}); missing sweeps are skipped, so those "
+                           "frames have fewer points than MAX_SWEEPS implies")
+
+    def __len__(self):
+        return len(self.infos)
+
+    def __getitem__(self, key):
+        self._epoch = key[0] if isinstance(key, tuple) else 0
+        return super().__getitem__(key)
+
+    def sweep_rng(self, index):
+        """The sample's own random stream for the sweep subset: (seed, epoch, index, STREAM_SWEEPS)."""
+        return sample_rng({RNG_KEY: make_rng_key(self.seed, self._epoch, index)}, STREAM_SWEEPS)
+
+    def _note_missing(self, path):
+        self.missing_sweeps += 1
+        count = self.missing_sweeps
+        if self.logger is not None and (count & (count - 1)) == 0:  # 1, 2, 4, 8, ...
+            self.logger.warning(f"{count} sweep file(s) missing so far in this process and skipped, e.g. {path}")
+
+    def get_lidar_with_sweeps(self, index, rng=None):
+        """[N, 5] float32: x, y, z, intensity, time lag (s) of the key frame and the chosen sweeps."""
+        info = self.infos[index]
+        points = load_scan(self.data_root / info["lidar_path"], NUM_BIN_COLUMNS)[:, :4]
+        parts, lags = [points], [np.zeros(len(points), dtype=np.float32)]
+        sweeps = info.get("sweeps", [])
+        if self.max_sweeps > 1 and sweeps:
+            rng = self.sweep_rng(index) if rng is None else rng
+            for k in choose_sweeps(len(sweeps), self.max_sweeps, rng):
+                sweep = sweeps[k]
+                path = self.data_root / sweep["lidar_path"]
+                if not path.is_file():
+                    self._note_missing(path)
+                    continue
+                sweep_points = remove_ego_points(load_scan(path, NUM_BIN_COLUMNS)[:, :4])
+                if sweep.get("transform_matrix") is not None:
+                    sweep_points[:, :3] = transform_points(sweep_points[:, :3], sweep["transform_matrix"])
+                parts.append(sweep_points)
+                lags.append(np.full(len(sweep_points), sweep["time_lag"], dtype=np.float32))
+        return np.concatenate([np.concatenate(parts), np.concatenate(lags)[:, None]], axis=1)
+
+    def get_sample(self, index, rng=None):
+        info = self.infos[index]
+        points = self.get_lidar_with_sweeps(index, rng)
+        return {"points": np.ascontiguousarray(points[:, self.columns]), "frame_id": Path(info["lidar_path"]).stem,
+                "metadata": {"token": info.get("token")}}
