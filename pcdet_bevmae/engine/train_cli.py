@@ -16,6 +16,7 @@ from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_
 from ..schema import validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import init_distributed, is_distributed, max_parameter_spread
+from ..models.amp import keep_input_layer_fp32
 from .optimization import build_optimizer, build_scheduler
 from .sync_bn import convert_sync_batchnorm
 from .trainer import train_model
@@ -177,6 +178,9 @@ def main(argv=None):
     if args.sync_bn and world_size > 1:
         model = convert_sync_batchnorm(model, device)
     model.to(device)
+    if use_amp:
+        keep_input_layer_fp32(model.backbone_3d)
+        logger.info("AMP: fp16 autocast, the encoder's first layer (point features) in fp32")
     optimizer = build_optimizer(model, optim_cfg)
 
     if args.pretrained_model:
