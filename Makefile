@@ -28,13 +28,20 @@ $(VENV)/.installed: setup.py
 	$(PIP) install -q -e ".[$(SPCONV_EXTRA),test]"
 	touch $@
 
+# The real nuscenes-devkit for the info-builder tests. Its numpy<2 pin would downgrade numpy, so its
+# dependencies are installed by hand and the devkit itself without them.
+$(VENV)/.installed-test: $(VENV)/.installed
+	$(PIP) install -q cachetools "matplotlib>=3.6" opencv-python-headless Pillow pyquaternion scikit-learn scipy
+	$(PIP) install -q --no-deps "nuscenes-devkit==1.2.0"
+	touch $@
+
 venv install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA) --num_frames $(DEMO_FRAMES)
 	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo
 
-test: $(VENV)/.installed
+test: $(VENV)/.installed-test
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
 
 clean:

@@ -30,6 +30,10 @@ setup(
         "cu124": ["spconv-cu124>=2.3"],
         "cu126": ["spconv-cu126>=2.3"],
         "test": ["pytest>=7"],
+        # tools/create_infos.py nuscenes. The devkit pins numpy < 2: give it an environment of its own (README).
+        "nuscenes": ["nuscenes-devkit>=1.2.0"],
+        # tools/create_infos.py waymo (no TensorFlow; numba, a core dependency, speeds up the record checksums).
+        "waymo": ["protobuf>=3.20"],
     },
     entry_points={"console_scripts": ["bevmae-train=pcdet_bevmae.engine.train_cli:main"]},
 )

@@ -7,10 +7,14 @@ import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
 from .dataset import BadSampleError, PretrainDataset, collate_batch
+from .combined import CombinedDataset
 from .folder import FolderDataset
+from .nuscenes import NuScenesDataset
 from .waymo import WaymoDataset
 
 __all__ = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset}
+__all__["NuScenesDataset"] = NuScenesDataset
+__all__["CombinedDataset"] = CombinedDataset
 
 
 class EpochDistributedSampler(DistributedSampler):

@@ -10,6 +10,9 @@ sweep's `transform_matrix` (None: already there) and a 5th column holding its `t
 MAX_SWEEPS below the number of sweeps + 1, a random subset is taken (as OpenPCDet does), drawn from the
 sample's own random stream so that a run repeats exactly. A missing sweep file is skipped and counted; a
 missing or unreadable key frame makes the sample bad (it is replaced).
+
+DROP_REPEATED_SWEEPS (default False, as OpenPCDet): when a scene's history runs out the infos repeat a sweep, and
+a scene's first frame lists itself 9 times, so its points are merged 10 times over; True merges each file once.
 """
 import pickle
 from pathlib import Path
@@ -76,6 +79,9 @@ class NuScenesDataset(PretrainDataset):
         self.infos = self.infos[::interval]
         if not self.infos:
             raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}")
+        # OpenPCDet merges what the infos list, repeats included: the first frame of a scene lists itself 9 times
+        # (so its points are there 10 times), the next ones repeat their earliest sweep. True merges each file once.
+        self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", False))
         self.missing_sweeps = 0
         self._epoch = 0
         available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
@@ -131,7 +137,7 @@ class NuScenesDataset(PretrainDataset):
     def _note_missing(self, path):
         self.missing_sweeps += 1
         count = self.missing_sweeps
-        if self.logger is not None and (count & (count - 1)) == 0:  # 1, 2, 4, 8, ...
+        if self.logger is not None and str(count).rstrip("0") == "1":  # 1, 10, 100, ...
             self.logger.warning(f"{count} sweep file(s) missing so far in this process and skipped, e.g. {path}")
 
     def get_lidar_with_sweeps(self, index, rng=None):
@@ -140,10 +146,15 @@ class NuScenesDataset(PretrainDataset):
         points = load_scan(self.data_root / info["lidar_path"], NUM_BIN_COLUMNS)[:, :4]
         parts, lags = [points], [np.zeros(len(points), dtype=np.float32)]
         sweeps = info.get("sweeps", [])
+        merged = {info["lidar_path"]}
         if self.max_sweeps > 1 and sweeps:
             rng = self.sweep_rng(index) if rng is None else rng
             for k in choose_sweeps(len(sweeps), self.max_sweeps, rng):
                 sweep = sweeps[k]
+                if self.drop_repeated_sweeps:
+                    if sweep["lidar_path"] in merged:
+                        continue
+                    merged.add(sweep["lidar_path"])
                 path = self.data_root / sweep["lidar_path"]
                 if not path.is_file():
                     self._note_missing(path)

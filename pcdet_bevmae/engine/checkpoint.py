@@ -129,7 +129,11 @@ def prune_checkpoints(ckpt_dir, max_keep):
 
 
 def _numpy_scalar_globals():
-    core = getattr(np, "_core", None) or np.core
+    try:
+        import numpy._core.multiarray  # noqa: F401  (numpy >= 2; only a shim on 1.26)
+        core = np._core
+    except ImportError:
+        core = np.core
     allowed = [core.multiarray.scalar, np.dtype]
     if core is not getattr(np, "core", core):  # also the pre-2.0 name, found in files numpy 1.x wrote
         allowed.append((core.multiarray.scalar, "numpy.core.multiarray.scalar"))

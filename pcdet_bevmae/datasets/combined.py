@@ -1,0 +1,159 @@
+"""Several datasets pre-training one encoder: one voxel geometry, one feature list, each source with its own reader
+and augmentation.
+
+    DATA_CONFIG:
+        DATASET: CombinedDataset
+        DATA_PATH: data                      # required by the loader; the sources have their own
+        POINT_CLOUD_RANGE: [...]             # shared: every source is cropped and voxelized with it
+        POINT_FEATURE_ENCODING: {encoding_type: absolute_coordinates_encoding, used_feature_list: [x, y, z]}
+        DATA_PROCESSOR: [...]                # shared: crop, shuffle, voxelize, bev_mae_masking
+        SOURCES:
+            - _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml    # or the dataset keys written inline
+              WEIGHT: 1.0
+            - _BASE_CONFIG_: cfgs/dataset_configs/nuscenes_dataset.yaml
+              WEIGHT: 2.0
+              SHIFT_COOR: [0.0, 0.0, 1.8]     # optional, added to xyz right after reading
+
+Each source is built by its own reader class (DATASET of the source) with its own DATA_PATH, splits, sampling,
+sweeps and DATA_AUGMENTOR; its POINT_CLOUD_RANGE, DATA_PROCESSOR and used_feature_list are replaced by the shared
+ones, so its src_feature_list must contain every shared feature (x, y, z across datasets). A sample is read and
+augmented by its source, reduced to the shared features, then processed by the shared DATA_PROCESSOR.
+
+WEIGHT is how many times, on average, each frame of the source is drawn per training epoch: the source holds
+WEIGHT * frames slots of the epoch (rounded half up), slot j being frame perm[j % frames] of a permutation drawn per
+epoch and source from the run's seed (1: every frame once; 2: twice; 0.5: a different random half each epoch).
+Evaluation mode reads every frame of every source once. Source `_BASE_CONFIG_` paths are tried relative to the
+project root, then the working directory and its parents.
+"""
+import copy
+from pathlib import Path
+
+import numpy as np
+from easydict import EasyDict
+
+from ..config import ConfigError, merge_new_config
+from ..processor.sample_rng import RNG_KEY, make_rng_key, sample_rng
+from .dataset import PretrainDataset
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+STREAM_SOURCES = 102  # per-epoch permutations of the sources' frames
+STREAM_SOURCE_SWEEPS = 103  # a source's own per-sample draws (nuScenes sweep subsets)
+SOURCE_KEY = "_combined_source"
+SOURCE_ONLY_KEYS = ("WEIGHT", "SHIFT_COOR", "NAME")
+
+
+def _source_name(cfg, index):
+    return cfg.get("NAME") or f"{index}:{cfg.DATASET}"
+
+
+class CombinedDataset(PretrainDataset):
+    def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
+        from . import __all__ as registry, resolve_data_path
+
+        dataset_cfg = copy.deepcopy(dataset_cfg)
+        encoding = dataset_cfg.POINT_FEATURE_ENCODING
+        encoding.setdefault("src_feature_list", list(encoding.used_feature_list))
+        if list(encoding.src_feature_list) != list(encoding.used_feature_list):
+            raise ConfigError("DATA_CONFIG.POINT_FEATURE_ENCODING of a CombinedDataset: give only used_feature_list "
+                              "(the features every source is reduced to); each source names its own "
+                              "src_feature_list")
+        augmentor = dataset_cfg.get("DATA_AUGMENTOR") or {}
+        if augmentor.get("AUG_CONFIG_LIST"):
+            raise ConfigError("DATA_CONFIG.DATA_AUGMENTOR of a CombinedDataset: augmentation belongs to each "
+                              "source (SOURCES[i].DATA_AUGMENTOR); remove the top-level one")
+        sources_cfg = dataset_cfg.get("SOURCES") or []
+        if not sources_cfg:
+            raise ConfigError("DATA_CONFIG.SOURCES of a CombinedDataset: list at least one source dataset config")
+        super().__init__(dataset_cfg, class_names, training, root_path, logger)
+        self.data_augmentor = None
+        self._epoch = 0
+        self._perm_cache = {}
+
+        self.sources, self.names, self.weights, self.shifts = [], [], [], []
+        for i, entry in enumerate(sources_cfg):
+            cfg = self._source_cfg(entry, dataset_cfg, i)
+            name = _source_name(cfg, i)
+            weight = cfg.get("WEIGHT", 1.0)
+            if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight < 0:
+                raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].WEIGHT = {weight!r}: a non-negative number")
+            shift = cfg.get("SHIFT_COOR")
+            if cfg.DATASET not in registry or cfg.DATASET == "CombinedDataset":
+                known = sorted(k for k in registry if k != "CombinedDataset")
+                raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].DATASET = {cfg.DATASET!r}: use one of {known}")
+            for key in SOURCE_ONLY_KEYS:
+                cfg.pop(key, None)
+            source = registry[cfg.DATASET](dataset_cfg=cfg, class_names=class_names, training=training,
+                                           root_path=resolve_data_path(cfg.DATA_PATH, PROJECT_ROOT), logger=logger)
+            self.sources.append(source)
+            self.names.append(name)
+            self.weights.append(float(weight))
+            self.shifts.append(None if shift is None else np.asarray(shift, dtype=np.float32).reshape(3))
+        self.slots = np.array([int(np.floor(w * len(s) + 0.5)) if training else len(s)
+                               for w, s in zip(self.weights, self.sources)], dtype=np.int64)
+        if self.slots.sum() == 0:
+            raise ConfigError("DATA_CONFIG.SOURCES: every source has WEIGHT 0 (or no frames)")
+        self.offsets = np.concatenate([[0], np.cumsum(self.slots)])
+        if logger is not None:
+            parts = ", ".join(f"{n} {len(s)} frames x {w:g} = {k}" for n, s, w, k in
+                              zip(self.names, self.sources, self.weights, self.slots))
+            logger.info(f"Combined dataset ({self.mode}): {parts}; {int(self.slots.sum())} samples per epoch, "
+                        f"features {list(encoding.used_feature_list)}")
+
+    @staticmethod
+    def _source_cfg(entry, top, index):
+        entry = EasyDict(copy.deepcopy(dict(entry)))
+        cfg = merge_new_config(EasyDict(), entry, source_file=PROJECT_ROOT / "cfgs" / "combined" / "_source.yaml")
+        if "DATASET" not in cfg or "DATA_PATH" not in cfg:
+            raise ConfigError(f"DATA_CONFIG.SOURCES[{index}]: a dataset config with DATASET and DATA_PATH (or a "
+                              "_BASE_CONFIG_ naming one)")
+        if "POINT_FEATURE_ENCODING" not in cfg:
+            raise ConfigError(f"DATA_CONFIG.SOURCES[{index}] ({cfg.DATASET}): give its POINT_FEATURE_ENCODING "
+                              "(src_feature_list: the columns its reader returns)")
+        cfg.POINT_CLOUD_RANGE = list(top.POINT_CLOUD_RANGE)
+        cfg.DATA_PROCESSOR = copy.deepcopy(top.DATA_PROCESSOR)
+        cfg.POINT_FEATURE_ENCODING.used_feature_list = list(top.POINT_FEATURE_ENCODING.used_feature_list)
+        cfg.POINT_FEATURE_ENCODING.encoding_type = top.POINT_FEATURE_ENCODING.encoding_type
+        return cfg
+
+    def __len__(self):
+        return int(self.slots.sum())
+
+    def __getitem__(self, key):
+        self._epoch = key[0] if isinstance(key, tuple) else 0
+        return super().__getitem__(key)
+
+    def locate(self, index):
+        """(source, frame index within the source) of a sample index in the current epoch."""
+        k = int(np.searchsorted(self.offsets, index, side="right") - 1)
+        j = int(index - self.offsets[k])
+        n = len(self.sources[k])
+        if not self.training:
+            return k, j
+        cached = self._perm_cache.get(k)
+        if cached is None or cached[0] != self._epoch:
+            rng = np.random.default_rng([self.seed, self._epoch, STREAM_SOURCES, k])
+            cached = self._perm_cache[k] = (self._epoch, rng.permutation(n))
+        return k, int(cached[1][j % n])
+
+    def get_sample(self, index):
+        k, frame = self.locate(index)
+        source = self.sources[k]
+        if getattr(source, "takes_sample_rng", False):
+            rng = sample_rng({RNG_KEY: make_rng_key(self.seed, self._epoch, index)}, STREAM_SOURCE_SWEEPS)
+            sample = source.get_sample(frame, rng=rng)
+        else:
+            sample = source.get_sample(frame)
+        sample[SOURCE_KEY] = k
+        sample["metadata"] = dict(sample.get("metadata") or {}, source=self.names[k])
+        return sample
+
+    def prepare_data(self, data_dict):
+        """The source's own steps (shift, augmentation, feature selection), then the shared pipeline."""
+        k = data_dict.pop(SOURCE_KEY)
+        source, shift = self.sources[k], self.shifts[k]
+        if shift is not None:
+            data_dict["points"][:, :3] += shift
+        if self.training and source.data_augmentor is not None:
+            data_dict = source.data_augmentor.forward(data_dict)
+        data_dict = source.point_feature_encoder.forward(data_dict)
+        return super().prepare_data(data_dict)

@@ -1,0 +1,87 @@
+"""Prepare datasets for BEV-MAE pre-training.
+
+    python tools/create_infos.py nuscenes --root data/nuscenes --version v1.0-trainval [--max_sweeps 10]
+        nuScenes tables -> DATA_PATH/VERSION/nuscenes_infos_10sweeps_{train,val}.pkl (needs nuscenes-devkit)
+    python tools/create_infos.py waymo --raw DIR_OF_TFRECORDS --out data/waymo [--workers 8] [--split auto]
+        Waymo tfrecords -> OpenPCDet's processed layout (no TensorFlow); finished sequences are skipped
+
+The builders import nothing but numpy and their own libraries (the devkit, protobuf), so this script also runs
+in an environment without torch, e.g. one made just for the devkit, which pins numpy < 2.
+"""
+import argparse
+import importlib
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DATASETS = REPO / "pcdet_bevmae" / "datasets"
+
+
+def _load(module, private_name):
+    """pcdet_bevmae.datasets.<module>, or, where the package cannot be imported (no torch in a builder-only
+    environment), the same file loaded on its own."""
+    try:
+        return importlib.import_module(f"pcdet_bevmae.datasets.{module}")
+    except ImportError:
+        pass
+    path = DATASETS / module
+    is_package = path.is_dir()
+    location = path / "__init__.py" if is_package else path.with_suffix(".py")
+    spec = importlib.util.spec_from_file_location(
+        private_name, location, submodule_search_locations=[str(path)] if is_package else None)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[private_name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="dataset", required=True)
+
+    nus = sub.add_parser("nuscenes", help="nuScenes info files from the raw tables (nuscenes-devkit)")
+    nus.add_argument("--root", default="data/nuscenes",
+                     help="DATA_PATH: holds VERSION/ (the tables in VERSION/VERSION/, samples/, sweeps/)")
+    nus.add_argument("--version", default="v1.0-trainval", choices=["v1.0-trainval", "v1.0-test", "v1.0-mini"])
+    nus.add_argument("--max_sweeps", type=int, default=10, help="key frame + MAX_SWEEPS - 1 sweeps per info")
+    nus.add_argument("--no_annos", action="store_true", help="leave the boxes out of the infos")
+    nus.add_argument("--quiet", action="store_true")
+
+    way = sub.add_parser("waymo", help="Waymo tfrecords -> processed layout, without TensorFlow")
+    way.add_argument("--raw", required=True, help="a folder of *.tfrecord files (searched recursively) or one file")
+    way.add_argument("--out", default="data/waymo", help="DATA_PATH of the Waymo dataset config")
+    way.add_argument("--processed_tag", default="waymo_processed_data_v0_5_0")
+    way.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
+    way.add_argument("--split", default="auto",
+                     help="ImageSets split of these files: train, val, test, or auto (already listed in "
+                          "ImageSets, else the folder name training/validation/testing, else train)")
+    way.add_argument("--no_verify_crc", action="store_true", help="skip the record checksums")
+    way.add_argument("--quiet", action="store_true")
+    return parser.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    if args.dataset == "nuscenes":
+        builder = _load("nuscenes_infos", "_bevmae_nuscenes_infos")
+        try:
+            summary = builder.build_nuscenes_infos(args.root, args.version, max_sweeps=args.max_sweeps,
+                                                   with_annos=not args.no_annos, verbose=not args.quiet)
+        except (ImportError, FileNotFoundError, ValueError) as err:
+            raise SystemExit(f"create_infos nuscenes: {err}")
+        print(json.dumps(summary, indent=1))
+        return 0
+    convert = _load("waymo_convert", "_bevmae_waymo_convert")
+    try:
+        summary = convert.convert_tfrecords(args.raw, args.out, processed_tag=args.processed_tag,
+                                            workers=args.workers, split=args.split,
+                                            verify_crc=not args.no_verify_crc, progress=not args.quiet)
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"create_infos waymo: {err}")
+    return 1 if summary["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
