@@ -18,8 +18,17 @@ endif
 DEMO_DATA ?= data/demo
 DEMO_CFG ?= cfgs/demo/bevmae_demo.yaml
 DEMO_FRAMES ?= 48
+DEMO_EPOCHS ?= 10
+DEMO_OUT := output/demo/bevmae_demo/demo
 
-.PHONY: venv install demo test clean
+PROBE_DATA ?= data/probe
+PROBE_HELDOUT ?= data/probe_heldout
+PROBE_RUN ?= output/probe
+PROBE_FRAMES ?= 64
+PROBE_PRETRAIN_EPOCHS ?= 10
+PROBE_SEEDS ?= 3
+
+.PHONY: venv install demo test probe clean
 
 $(VENV)/.installed: setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -39,10 +48,26 @@ venv install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA) --num_frames $(DEMO_FRAMES)
-	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo
+	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo --epochs $(DEMO_EPOCHS)
+	$(PY) tools/make_demo_data.py --out $(DEMO_DATA)_frame --format npy --num_frames 1 --seed 7 --quiet
+	$(PY) tools/visualize.py --ckpt $(DEMO_OUT)/ckpt/checkpoint_epoch_$(DEMO_EPOCHS).pth --cfg_file $(DEMO_CFG) \
+		--frame $(DEMO_DATA)_frame/000000.npy --out $(DEMO_OUT)/bev.png
 
 test: $(VENV)/.installed-test
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
+
+# Does the pre-training help? Labelled demo scenes (pre-training ignores the labels), a short pre-training,
+# then the frozen encoder and a random-init one probed with the same center-heatmap head, frames and seeds.
+# The head trains on PROBE_DATA's train split; the held-out frames are fresh scenes (another seed).
+probe: $(VENV)/.installed
+	$(PY) tools/make_demo_data.py --out $(PROBE_DATA) --num_frames $(PROBE_FRAMES) --quiet
+	$(PY) tools/make_demo_data.py --out $(PROBE_HELDOUT) --num_frames $(PROBE_FRAMES) --seed 1 --quiet
+	OMP_NUM_THREADS=1 $(PY) tools/train.py --cfg_file $(DEMO_CFG) --output_dir $(PROBE_RUN) \
+		--epochs $(PROBE_PRETRAIN_EPOCHS) --ckpt_save_interval $(PROBE_PRETRAIN_EPOCHS) --workers 1 \
+		--fix_random_seed --no_progress --set DATA_CONFIG.DATA_PATH $(PROBE_DATA)
+	OMP_NUM_THREADS=1 $(PY) tools/probe.py --cfg_file $(DEMO_CFG) --data $(PROBE_DATA) --val_data $(PROBE_HELDOUT) \
+		--compare $(PROBE_RUN)/ckpt/checkpoint_epoch_$(PROBE_PRETRAIN_EPOCHS).pth --seeds $(PROBE_SEEDS) \
+		--json $(PROBE_RUN)/probe.json
 
 clean:
 	rm -rf $(VENV) output build *.egg-info

@@ -14,24 +14,49 @@ MODEL (NAME: BEVMAE):
     VFE.TOKEN_DIM                 optional; if given it must equal the number of point features
     BACKBONE_3D.NAME              VoxelResBackBone8x | VoxelBackBone8x (stock, untouched); USE_BIAS as OpenPCDet
     MAP_TO_BEV.NAME: HeightCompression, NUM_BEV_FEATURES: 256
-    DECODER.TYPE: conv3x3         one 3x3 conv + BN + ReLU on the BEV map
+    DECODER.NAME: BEVMAEDecoder
+    DECODER.TYPE: conv3x3         conv3x3 (3x3 conv + BN + ReLU) | resblock (two 3x3 convs + BN, residual) |
+                                  transformer (windowed multi-head self-attention + MLP)
     DECODER.NUM_PRED_POINTS: 20   points predicted per masked cell
-    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 1.0   weights of the Chamfer and density terms (0 switches one off)
+    DECODER.SPARSE: False         conv3x3 only: compute the conv and its BatchNorm on the cells next to non-empty
+                                  cells only (same values and statistics as the dense conv, less work)
+    DECODER.WINDOW_SIZE: 8        transformer: cells per side of an attention window
+    DECODER.NUM_HEADS: 8          transformer: attention heads; must divide NUM_BEV_FEATURES
+    DECODER.MLP_RATIO: 4.0        transformer: MLP hidden width / NUM_BEV_FEATURES
+    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 1.0   weights of the Chamfer and density terms; 0 switches a term off
+                                  (its head is not built, its loss not computed); not both 0
+
+The voxel-masking baseline (MODEL.NAME: VoxelMAE, method.md §5) replaces the masking step by
+    NAME: voxel_mae_masking
+    MASK_RATIO: 0.7               fraction of each sample's non-empty fine voxels that is masked (removed), in (0, 1)
+    COORD_TARGET: normalized      normalized (offsets to the voxel centre / voxel size) | absolute (metres)
+and uses
+    VFE.NAME: MeanVFE             (or PointTokenVFE with POINT_TOKEN: False; there is no token)
+    DECODER.NAME: VoxelMAEDecoder, DECODER.TYPE: sparse_inverse, DECODER.NUM_PRED_POINTS: 5 per masked voxel
+    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 0  (Chamfer only; there is no density target)
+    MAP_TO_BEV                    not used (no BEV map is built); it may stay in the config
 """
 from .config import ConfigError
 
 ENCODER_STRIDES = {"VoxelBackBone8x": 8, "VoxelResBackBone8x": 8}
 VFE_NAMES = ("MeanVFE", "PointTokenVFE")
-DECODER_TYPES = ("conv3x3",)
+DECODER_TYPES = ("conv3x3", "resblock", "transformer")
+MASKING_STEPS = {"BEVMAE": "bev_mae_masking", "VoxelMAE": "voxel_mae_masking"}
 
 MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "BEV_STRIDE": 8, "COORD_TARGET": "normalized",
                     "DENSITY_TARGET": "occupied_volume"}
 MASKING_KEYS = set(MASKING_DEFAULTS) | {"NAME", "CELL_SIZE"}
 VFE_KEYS = {"NAME", "POINT_TOKEN", "TOKEN_DIM"}
 DECODER_DEFAULTS = {"NAME": "BEVMAEDecoder", "TYPE": "conv3x3", "NUM_PRED_POINTS": 20}
+DECODER_KEYS = set(DECODER_DEFAULTS) | {"SPARSE", "WINDOW_SIZE", "NUM_HEADS", "MLP_RATIO"}
+TRANSFORMER_DEFAULTS = {"WINDOW_SIZE": 8, "NUM_HEADS": 8, "MLP_RATIO": 4.0}
+VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
+VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
+VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "NUM_PRED_POINTS": 5}
 LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
 
 _PREFIX = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
+_VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
 
 
 def _unknown(section, keys, allowed):
@@ -40,15 +65,34 @@ def _unknown(section, keys, allowed):
         raise ConfigError(f"{section}: unknown key(s) {extra}; allowed: {sorted(allowed)} (see pcdet_bevmae/schema.py)")
 
 
+def _check_ratio(prefix, ratio):
+    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 < ratio < 1:
+        raise ConfigError(f"{prefix}.MASK_RATIO = {ratio!r}: must be a number in (0, 1), e.g. 0.7")
+
+
+def _positive_int(key, value, hint):
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{key} = {value!r}: a positive integer ({hint})")
+
+
+def validate_voxel_masking_step(config):
+    from .processor.voxel_masking import COORD_TARGETS
+
+    _unknown(_VOXEL_PREFIX, config.keys(), VOXEL_MASKING_KEYS)
+    for key, default in VOXEL_MASKING_DEFAULTS.items():
+        config.setdefault(key, default)
+    _check_ratio(_VOXEL_PREFIX, config.MASK_RATIO)
+    if config.COORD_TARGET not in COORD_TARGETS:
+        raise ConfigError(f"{_VOXEL_PREFIX}.COORD_TARGET = {config.COORD_TARGET!r}: use one of {list(COORD_TARGETS)}")
+
+
 def validate_masking_step(config):
     from .processor.bev_masking import COORD_TARGETS, DENSITY_TARGETS
 
     _unknown(_PREFIX, config.keys(), MASKING_KEYS)
     for key, default in MASKING_DEFAULTS.items():
         config.setdefault(key, default)
-    ratio = config.MASK_RATIO
-    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not 0 < ratio < 1:
-        raise ConfigError(f"{_PREFIX}.MASK_RATIO = {ratio!r}: must be a number in (0, 1), e.g. 0.7")
+    _check_ratio(_PREFIX, config.MASK_RATIO)
     stride = config.BEV_STRIDE
     if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
         raise ConfigError(f"{_PREFIX}.BEV_STRIDE = {stride!r}: must be a positive integer (8 for the stock encoders)")
@@ -65,23 +109,86 @@ def _find_step(processor_list, name):
     return None
 
 
-def validate_config(cfg):
-    """Cross-checks between the data and model sections of a BEV-MAE pre-training config."""
-    data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
-    steps = data_cfg.get("DATA_PROCESSOR", [])
+def _check_masking_steps(steps, model_name):
     names = [s.get("NAME") for s in steps]
-    masking = _find_step(steps, "bev_mae_masking")
-    voxelize = _find_step(steps, "transform_points_to_voxels")
+    wanted = MASKING_STEPS[model_name]
+    others = [name for name in MASKING_STEPS.values() if name != wanted and name in names]
+    if others:
+        raise ConfigError(f"DATA_CONFIG.DATA_PROCESSOR: MODEL.NAME {model_name} masks with '{wanted}'; remove "
+                          f"the {others} step (restate DATA_PROCESSOR in full: lists replace the base's wholesale)")
+    masking = _find_step(steps, wanted)
     if masking is None:
-        raise ConfigError("DATA_CONFIG.DATA_PROCESSOR has no 'bev_mae_masking' step: add one after "
-                          "transform_points_to_voxels (see cfgs/waymo/bevmae_pretrain.yaml)")
-    if voxelize is None or names.index("transform_points_to_voxels") > names.index("bev_mae_masking"):
-        raise ConfigError("DATA_CONFIG.DATA_PROCESSOR: 'bev_mae_masking' must come after 'transform_points_to_voxels'")
-    validate_masking_step(masking)
+        raise ConfigError(f"DATA_CONFIG.DATA_PROCESSOR has no '{wanted}' step: add one after "
+                          "transform_points_to_voxels (see cfgs/waymo/bevmae_pretrain.yaml, "
+                          "cfgs/waymo/ablations/masking_voxel.yaml)")
+    voxelize = _find_step(steps, "transform_points_to_voxels")
+    if voxelize is None or names.index("transform_points_to_voxels") > names.index(wanted):
+        raise ConfigError(f"DATA_CONFIG.DATA_PROCESSOR: '{wanted}' must come after 'transform_points_to_voxels'")
+    return masking, voxelize
 
+
+def _check_encoder(model_cfg):
     encoder = model_cfg.BACKBONE_3D.NAME
     if encoder not in ENCODER_STRIDES:
         raise ConfigError(f"MODEL.BACKBONE_3D.NAME = {encoder!r}: BEV-MAE supports {sorted(ENCODER_STRIDES)}")
+    return encoder
+
+
+def _check_loss(model_cfg):
+    loss = model_cfg.setdefault("LOSS", {})
+    _unknown("MODEL.LOSS", loss.keys(), set(LOSS_DEFAULTS))
+    for key, default in LOSS_DEFAULTS.items():
+        loss.setdefault(key, default)
+        if isinstance(loss[key], bool) or not isinstance(loss[key], (int, float)) or loss[key] < 0:
+            raise ConfigError(f"MODEL.LOSS.{key} = {loss[key]!r}: a non-negative number")
+    return loss
+
+
+def _check_bev_decoder(decoder, num_bev_features):
+    _unknown("MODEL.DECODER", decoder.keys(), DECODER_KEYS)
+    for key, default in DECODER_DEFAULTS.items():
+        decoder.setdefault(key, default)
+    if decoder.NAME != "BEVMAEDecoder":
+        raise ConfigError(f"MODEL.DECODER.NAME = {decoder.NAME!r}: BEVMAE uses BEVMAEDecoder (pick the block with "
+                          "DECODER.TYPE)")
+    if decoder.TYPE not in DECODER_TYPES:
+        raise ConfigError(f"MODEL.DECODER.TYPE = {decoder.TYPE!r}: use one of {list(DECODER_TYPES)}")
+    _positive_int("MODEL.DECODER.NUM_PRED_POINTS", decoder.NUM_PRED_POINTS, "20")
+    if "SPARSE" in decoder:
+        if not isinstance(decoder.SPARSE, bool):
+            raise ConfigError(f"MODEL.DECODER.SPARSE = {decoder.SPARSE!r}: True or False")
+        if decoder.SPARSE and decoder.TYPE != "conv3x3":
+            raise ConfigError(f"MODEL.DECODER.SPARSE: True applies to TYPE conv3x3 only (TYPE is {decoder.TYPE!r}); "
+                              "set SPARSE: False")
+    if decoder.TYPE == "transformer":
+        for key, default in TRANSFORMER_DEFAULTS.items():
+            decoder.setdefault(key, default)
+    if "WINDOW_SIZE" in decoder:
+        _positive_int("MODEL.DECODER.WINDOW_SIZE", decoder.WINDOW_SIZE, "cells per window side, e.g. 8")
+    if "NUM_HEADS" in decoder:
+        _positive_int("MODEL.DECODER.NUM_HEADS", decoder.NUM_HEADS, "e.g. 8")
+        if num_bev_features % decoder.NUM_HEADS:
+            raise ConfigError(f"MODEL.DECODER.NUM_HEADS = {decoder.NUM_HEADS}: must divide the "
+                              f"{num_bev_features} BEV channels (MAP_TO_BEV.NUM_BEV_FEATURES), e.g. 8")
+    if "MLP_RATIO" in decoder:
+        ratio = decoder.MLP_RATIO
+        if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or ratio <= 0:
+            raise ConfigError(f"MODEL.DECODER.MLP_RATIO = {ratio!r}: a positive number (4.0)")
+
+
+def validate_config(cfg):
+    """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
+    data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
+    model_name = model_cfg.get("NAME", "BEVMAE")
+    if model_name not in MASKING_STEPS:
+        raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")
+    steps = data_cfg.get("DATA_PROCESSOR", [])
+    masking, voxelize = _check_masking_steps(steps, model_name)
+    if model_name == "VoxelMAE":
+        return _validate_voxel_mae(cfg, masking)
+    validate_masking_step(masking)
+
+    encoder = _check_encoder(model_cfg)
     if masking.BEV_STRIDE != ENCODER_STRIDES[encoder]:
         raise ConfigError(f"{_PREFIX}.BEV_STRIDE = {masking.BEV_STRIDE}: {encoder} has BEV stride "
                           f"{ENCODER_STRIDES[encoder]}; set BEV_STRIDE: {ENCODER_STRIDES[encoder]}")
@@ -105,22 +212,42 @@ def validate_config(cfg):
                           f"{list(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)}; set TOKEN_DIM: {num_features} "
                           "or remove it")
 
-    decoder = model_cfg.setdefault("DECODER", {})
-    _unknown("MODEL.DECODER", decoder.keys(), set(DECODER_DEFAULTS))
-    for key, default in DECODER_DEFAULTS.items():
-        decoder.setdefault(key, default)
-    if decoder.TYPE not in DECODER_TYPES:
-        raise ConfigError(f"MODEL.DECODER.TYPE = {decoder.TYPE!r}: use one of {list(DECODER_TYPES)}")
-    if isinstance(decoder.NUM_PRED_POINTS, bool) or not isinstance(decoder.NUM_PRED_POINTS, int) \
-            or decoder.NUM_PRED_POINTS < 1:
-        raise ConfigError(f"MODEL.DECODER.NUM_PRED_POINTS = {decoder.NUM_PRED_POINTS!r}: a positive integer (20)")
-
-    loss = model_cfg.setdefault("LOSS", {})
-    _unknown("MODEL.LOSS", loss.keys(), set(LOSS_DEFAULTS))
-    for key, default in LOSS_DEFAULTS.items():
-        loss.setdefault(key, default)
-        if isinstance(loss[key], bool) or not isinstance(loss[key], (int, float)) or loss[key] < 0:
-            raise ConfigError(f"MODEL.LOSS.{key} = {loss[key]!r}: a non-negative number")
+    num_bev_features = int(model_cfg.get("MAP_TO_BEV", {}).get("NUM_BEV_FEATURES", 256))
+    _check_bev_decoder(model_cfg.setdefault("DECODER", {}), num_bev_features)
+    loss = _check_loss(model_cfg)
     if loss.W_COORD == 0 and loss.W_DENSITY == 0:
         raise ConfigError("MODEL.LOSS: W_COORD and W_DENSITY are both 0; nothing would be learned")
+    return cfg
+
+
+def _validate_voxel_mae(cfg, masking):
+    model_cfg = cfg.MODEL
+    validate_voxel_masking_step(masking)
+    _check_encoder(model_cfg)
+    vfe = model_cfg.VFE
+    _unknown("MODEL.VFE", vfe.keys(), VFE_KEYS)
+    if vfe.NAME not in VFE_NAMES:
+        raise ConfigError(f"MODEL.VFE.NAME = {vfe.NAME!r}: use one of {list(VFE_NAMES)}")
+    if vfe.NAME == "PointTokenVFE" and vfe.get("POINT_TOKEN", True):
+        raise ConfigError("MODEL.VFE: VoxelMAE removes masked voxels from the input, so a point token would never be "
+                          "used; set VFE.NAME: MeanVFE (or POINT_TOKEN: False)")
+    decoder = model_cfg.setdefault("DECODER", {})
+    # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it switched off.
+    if decoder.get("SPARSE", False):
+        raise ConfigError("MODEL.DECODER.SPARSE: only the BEV conv3x3 decoder has a sparse form; set it False for "
+                          "VoxelMAE")
+    decoder.pop("SPARSE", None)
+    _unknown("MODEL.DECODER", decoder.keys(), set(VOXEL_DECODER_DEFAULTS))
+    for key, default in VOXEL_DECODER_DEFAULTS.items():
+        decoder.setdefault(key, default)
+    if decoder.NAME != "VoxelMAEDecoder" or decoder.TYPE != "sparse_inverse":
+        raise ConfigError(f"MODEL.DECODER = {decoder.NAME}/{decoder.TYPE}: VoxelMAE uses NAME: VoxelMAEDecoder, "
+                          "TYPE: sparse_inverse")
+    _positive_int("MODEL.DECODER.NUM_PRED_POINTS", decoder.NUM_PRED_POINTS, "5 per masked voxel")
+    loss = _check_loss(model_cfg)
+    if loss.W_COORD <= 0:
+        raise ConfigError(f"MODEL.LOSS.W_COORD = {loss.W_COORD}: VoxelMAE learns from the Chamfer term only; "
+                          "set it > 0")
+    if loss.W_DENSITY != 0:
+        raise ConfigError(f"MODEL.LOSS.W_DENSITY = {loss.W_DENSITY}: VoxelMAE has no density target; set W_DENSITY: 0")
     return cfg

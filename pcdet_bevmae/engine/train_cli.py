@@ -119,7 +119,7 @@ def main(argv=None):
         cfg = cfg_from_yaml_file(args.cfg_file)
         if args.set_cfgs:
             cfg_from_list(args.set_cfgs, cfg)
-        if cfg.MODEL.NAME != "BEVMAE":
+        if cfg.MODEL.NAME not in ("BEVMAE", "VoxelMAE"):
             refuse_detector_config(cfg, args.cfg_file, argv)
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")

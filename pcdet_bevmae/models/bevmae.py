@@ -81,7 +81,11 @@ class BEVMAE(nn.Module):
                            predict_coords=self.w_coord > 0, predict_density=self.w_density > 0)
 
     def forward(self, batch_dict):
+        # A decoder that reads the encoder's sparse output itself (DECODER.SPARSE) needs no dense BEV map.
+        skip_bev = getattr(self.bevmae_decoder, "reads_encoded_tensor", False)
         for module in self.module_list:
+            if skip_bev and module is self.map_to_bev_module:
+                continue
             batch_dict = module(batch_dict)
         if self.training:
             loss, tb_dict, disp_dict = self.get_training_loss(batch_dict)
@@ -101,9 +105,10 @@ class BEVMAE(nn.Module):
         return num_cells * dist.get_world_size() / max(total.item(), 1.0)
 
     def get_training_loss(self, batch_dict):
-        num_cells = int(batch_dict["bev_mask_cells"].shape[0])
-        device = batch_dict["bevmae_zero"].device
-        scale = self._cross_rank_scale(num_cells, device)
+        # one row per masked cell in whichever head is on
+        pred = batch_dict["bevmae_pred_points" if self.w_coord > 0 else "bevmae_pred_density"]
+        num_cells = int(pred.shape[0])
+        scale = self._cross_rank_scale(num_cells, pred.device)
         tb_dict = {"num_masked_cells": float(num_cells),
                    "num_target_points": float(batch_dict["bev_mask_points"].shape[0])}
         if num_cells == 0:

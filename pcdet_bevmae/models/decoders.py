@@ -3,8 +3,9 @@
 `MODEL.DECODER.TYPE` picks the block run on the BEV map (method.md §3, the paper's decoder table):
 
 - `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE: True` the same conv and the
-  same BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`);
-  outputs, statistics and gradients equal the dense version's.
+  same BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`),
+  from the encoder's sparse output directly (the dense BEV map is then not built); outputs, statistics and the
+  gradients of the parameters and the encoder equal the dense version's.
 - `resblock`: a ResNet basic block: conv3x3-BN-ReLU-conv3x3-BN, plus the input, then ReLU.
 - `transformer`: one pre-norm transformer block (multi-head self-attention, then an MLP, each with a residual)
   over non-overlapping `WINDOW_SIZE` x `WINDOW_SIZE` windows of BEV cells, with a learnable position embedding
@@ -38,6 +39,19 @@ class ResBlock(nn.Module):
         return F.relu(out + x)
 
 
+class WindowPositionEmbedding(nn.Module):
+    """A learnable vector per position of a window. A leaf module, so optimizers that gather leaf-module
+    parameters (OpenPCDet's adam_onecycle) train it."""
+
+    def __init__(self, length, channels):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(length, channels))
+        nn.init.trunc_normal_(self.weight, std=0.02)
+
+    def forward(self, tokens):
+        return tokens + self.weight
+
+
 class WindowTransformerBlock(nn.Module):
     """Pre-norm transformer block over non-overlapping windows of a BEV map.
 
@@ -50,8 +64,7 @@ class WindowTransformerBlock(nn.Module):
         if channels % num_heads:
             raise ValueError(f"NUM_HEADS {num_heads} must divide the {channels} BEV channels")
         self.channels, self.window_size, self.num_heads = channels, window_size, num_heads
-        self.pos_embed = nn.Parameter(torch.zeros(window_size * window_size, channels))
-        nn.init.trunc_normal_(self.pos_embed, std=0.02)
+        self.pos_embed = WindowPositionEmbedding(window_size * window_size, channels)
         self.norm1 = nn.LayerNorm(channels)
         self.qkv = nn.Linear(channels, 3 * channels)
         self.proj = nn.Linear(channels, channels)
@@ -80,7 +93,7 @@ class WindowTransformerBlock(nn.Module):
         """tokens [N, ws * ws, C], valid [N, ws * ws] → decoded tokens [N, ws * ws, C]."""
         n, length, c = tokens.shape
         heads = self.num_heads
-        x = tokens + self.pos_embed
+        x = self.pos_embed(tokens)
         qkv = self.qkv(self.norm1(x)).view(n, length, 3, heads, c // heads).permute(2, 0, 3, 1, 4)
         mask = None if bool(valid.all()) else valid.view(n, 1, 1, length)
         attn = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)
@@ -98,66 +111,112 @@ class WindowTransformerBlock(nn.Module):
 
 
 class _SupportConvFn(torch.autograd.Function):
-    """y[s] = sum_k x_rows[index[s, k]] @ weight_k^T over the 9 taps, saving only x and the index (the gathered
-    neighbourhoods are rebuilt tap by tap in the backward pass, as a dense conv's im2col would be)."""
+    """y[s] = sum_k x[index[s, k]] @ weight_k^T over the 9 taps, x being the rows of the occupied cells plus a
+    zero row (index K). Saves x and the two index tables only. The gradient of x needs no scatter: the output
+    cell that reads occupied cell o through tap k is o - offset_k, listed in `reverse` [K, 9] (index S: none)."""
 
     @staticmethod
-    def forward(ctx, x_rows, index, weight_taps):
-        out = x_rows.new_zeros(index.shape[0], weight_taps.shape[1])
+    def forward(ctx, x, index, reverse, weight_taps):
+        x_ext = torch.cat([x, x.new_zeros(1, x.shape[1])])
+        out = x.new_zeros(index.shape[0], weight_taps.shape[1])
         for k in range(weight_taps.shape[0]):
-            out.addmm_(x_rows.index_select(0, index[:, k]), weight_taps[k].t())
-        ctx.save_for_backward(x_rows, index, weight_taps)
+            out.addmm_(x_ext.index_select(0, index[:, k]), weight_taps[k].t())
+        ctx.save_for_backward(x_ext, index, reverse, weight_taps)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        x_rows, index, weight_taps = ctx.saved_tensors
+        x_ext, index, reverse, weight_taps = ctx.saved_tensors
         grad_x = grad_w = None
         if ctx.needs_input_grad[0]:
-            grad_x = torch.zeros_like(x_rows)
-        if ctx.needs_input_grad[2]:
-            grad_w = torch.empty_like(weight_taps)
-        for k in range(weight_taps.shape[0]):
-            if grad_x is not None:
-                grad_x.index_add_(0, index[:, k], grad_out @ weight_taps[k])
-            if grad_w is not None:
-                grad_w[k] = grad_out.t() @ x_rows.index_select(0, index[:, k])
-        return grad_x, None, grad_w
+            g_ext = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])])
+            grad_x = x_ext.new_zeros(reverse.shape[0], x_ext.shape[1])
+            for k in range(weight_taps.shape[0]):
+                grad_x.addmm_(g_ext.index_select(0, reverse[:, k]), weight_taps[k])
+        if ctx.needs_input_grad[3]:
+            grad_w = torch.stack([grad_out.t() @ x_ext.index_select(0, index[:, k])
+                                  for k in range(weight_taps.shape[0])])
+        return grad_x, None, None, grad_w
 
 
-def support_conv3x3(block, bev, cells):
+def occupied_rows(batch_dict):
+    """The BEV map's occupied cells and their features, without densifying: (cells [K, 3] long (b, y, x) in
+    ascending order, features [K, C], (B, C, H, W)).
+
+    The occupied cells are those where the encoder output has a site (at any height), the only cells where the
+    map can be non-zero. Read from `encoded_spconv_tensor` (channel c * D + d = channel c at height d, as
+    HeightCompression folds it) when there is no `spatial_features`; otherwise gathered from that dense map
+    (with the encoder's sites, if given, else the cells with a non-zero channel)."""
+    encoded = batch_dict.get("encoded_spconv_tensor")
+    bev = batch_dict.get("spatial_features")
+    if bev is not None:
+        b, c, h, w = bev.shape
+    else:
+        depth, h, w = (int(v) for v in encoded.spatial_shape)
+        b, c = int(encoded.batch_size), encoded.features.shape[1] * depth
+    if encoded is None:
+        cells = torch.nonzero((bev != 0).any(dim=1))
+        return cells, bev[cells[:, 0], :, cells[:, 1], cells[:, 2]], (b, c, h, w)
+    idx = encoded.indices.long()
+    site_cell = (idx[:, 0] * h + idx[:, 2]) * w + idx[:, 3]
+    row = torch.full((b * h * w,), -1, dtype=torch.long, device=idx.device)
+    row[site_cell] = 0
+    flat = torch.nonzero(row >= 0).squeeze(1)
+    row[flat] = torch.arange(flat.numel(), device=idx.device)
+    cells = torch.stack([flat // (h * w), (flat // w) % h, flat % w], dim=1)
+    if bev is not None:
+        return cells, bev[cells[:, 0], :, cells[:, 1], cells[:, 2]], (b, c, h, w)
+    depth = c // encoded.features.shape[1]
+    feats = encoded.features.new_zeros(flat.numel(), depth, encoded.features.shape[1])
+    feats = feats.index_put((row[site_cell], idx[:, 1]), encoded.features)
+    return cells, feats.transpose(1, 2).reshape(flat.numel(), c), (b, c, h, w)
+
+
+def support_conv3x3(block, x_occ, occupied, shape, cells):
     """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU of `block` (the conv3x3 decoder's Sequential),
     evaluated on the support only; returns the outputs [M, C] at `cells` [M, 3] (b, y, x) and the conv values on
-    the support (for the keep-in-graph term).
+    the support (for the keep-in-graph term). `occupied` [K, 3] (b, y, x) and `x_occ` [K, C]: the cells where the
+    map [B, C, H, W] (`shape`) may be non-zero, and their features; the map itself is never built.
 
-    Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. On the BEV map the
-    input is zero outside the cells the encoder output occupies, so the conv can be non-zero only on the
-    non-zero cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions
-    follow from the values on S and the count of zeros elsewhere:
+    Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. The BEV map is zero
+    outside the occupied cells (the encoder output's sites), so the conv can be non-zero only on the occupied
+    cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions follow
+    from the values on S and the count of zeros elsewhere:
         mean = sum_S y / N,   var = (sum_S (y - mean)^2 + (N - |S|) mean^2) / N,
     and the running statistics are updated as BatchNorm2d does (unbiased variance, same momentum). Dense and
-    support evaluation therefore give the same outputs at every cell, the same statistics and the same
-    gradients; a requested cell outside S has conv value 0, as in the dense map.
+    support evaluation give the same outputs at every cell (a requested cell outside S has conv value 0, as in
+    the dense map), the same statistics, and the same gradients for the parameters and for the map at every
+    occupied cell (the 3x3 neighbourhood of an occupied cell lies in S). The map's gradient at empty cells is
+    left 0 (the dense conv gives them one, which the encoder's sparse-to-dense step discards).
     """
     conv, bn = block[0], block[1]
-    b, c, h, w = bev.shape
-    occupied = (bev != 0).any(dim=1, keepdim=True).to(bev.dtype)
-    flat_support = (F.max_pool2d(occupied, 3, stride=1, padding=1) > 0).view(-1)
-    sites = torch.nonzero(flat_support).squeeze(1)                       # b * H * W + y * W + x
-    # rows of a zero-padded, channels-last copy of the map: [B * (H + 2) * (W + 2), C]
-    rows = F.pad(bev, (1, 1, 1, 1)).permute(0, 2, 3, 1).reshape(-1, c)
-    sb, rem = sites // (h * w), sites % (h * w)
-    base = (sb * (h + 2) + rem // w) * (w + 2) + rem % w                 # top-left tap of the 3x3 window
-    taps = torch.tensor([dy * (w + 2) + dx for dy in range(3) for dx in range(3)], device=bev.device)
-    index = base.unsqueeze(1) + taps.unsqueeze(0)
-    weight = conv.weight                                                 # [Cout, Cin, 3, 3]
+    b, c, h, w = shape
+    hp, wp = h + 2, w + 2                                          # flat indices on a grid padded by one cell
+    device = x_occ.device
+    ob, oy, ox = occupied.unbind(1)
+    num_occ = x_occ.shape[0]
+    occ_flat = (ob * hp + oy + 1) * wp + ox + 1
+    delta = torch.tensor([(dy - 1) * wp + (dx - 1) for dy in range(3) for dx in range(3)], device=device)
+    inside = torch.zeros(b, hp, wp, dtype=torch.bool, device=device)
+    inside[:, 1:h + 1, 1:w + 1] = True
+    mark = torch.zeros(b * hp * wp, dtype=torch.bool, device=device)
+    mark[(occ_flat.unsqueeze(1) + delta).view(-1)] = True
+    sup_flat = torch.nonzero(mark & inside.view(-1)).squeeze(1)    # the support S (inside the map), ascending
+    num_sup = sup_flat.numel()
+    table = torch.full((b * hp * wp,), num_occ, dtype=torch.long, device=device)
+    table[occ_flat] = torch.arange(num_occ, device=device)
+    index = table[sup_flat.unsqueeze(1) + delta]                   # [S, 9] rows of x_occ (num_occ: zero row)
+    table.fill_(num_sup)
+    table[sup_flat] = torch.arange(num_sup, device=device)
+    reverse = table[occ_flat.unsqueeze(1) - delta]                 # [K, 9] the output reading o through tap k
+    weight = conv.weight                                           # [Cout, Cin, 3, 3]
     weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
-    y = _SupportConvFn.apply(rows, index, weight_taps)                   # [|S|, Cout]
+    y = _SupportConvFn.apply(x_occ, index, reverse, weight_taps)   # [S, Cout]
 
     total = b * h * w
     if bn.training:
         mean = y.sum(0) / total
-        var = (((y - mean) ** 2).sum(0) + (total - y.shape[0]) * mean ** 2) / total
+        var = (((y - mean) ** 2).sum(0) + (total - num_sup) * mean ** 2) / total
         if bn.track_running_stats:
             with torch.no_grad():
                 bn.num_batches_tracked.add_(1)
@@ -166,10 +225,8 @@ def support_conv3x3(block, bev, cells):
                 bn.running_var.mul_(1 - momentum).add_(momentum * var * total / max(total - 1, 1))
     else:
         mean, var = bn.running_mean, bn.running_var
-    position = torch.full((flat_support.numel(),), sites.numel(), dtype=torch.long, device=bev.device)
-    position[sites] = torch.arange(sites.numel(), device=bev.device)
-    want = position[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
-    y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]           # the extra row: conv value 0
+    want = table[(cells[:, 0] * hp + cells[:, 1] + 1) * wp + cells[:, 2] + 1]
+    y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]     # the extra row: conv value 0
     out = (y_cells - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
     return F.relu(out), y
 
@@ -204,11 +261,19 @@ class BEVMAEDecoder(nn.Module):
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
         self.density_head = nn.Linear(input_channels, 1) if predict_density else None
 
-    def _cell_features(self, bev, cells):
+    @property
+    def reads_encoded_tensor(self):
+        """True when the decoder reads the encoder's sparse output itself (SPARSE), so the network can skip
+        building the dense BEV map."""
+        return self.sparse
+
+    def _cell_features(self, batch_dict, cells):
         """Decoded features [M, C] at `cells` (b, y, x) and a tensor whose `sum() * 0` keeps every decoder
         parameter in the graph."""
         if self.sparse:
-            return support_conv3x3(self.blocks, bev, cells)
+            occupied, x_occ, shape = occupied_rows(batch_dict)
+            return support_conv3x3(self.blocks, x_occ, occupied, shape, cells)
+        bev = batch_dict["spatial_features"]
         if self.decoder_type == "transformer":
             return self._window_features(bev, cells)
         out = self.blocks(bev)
@@ -230,7 +295,7 @@ class BEVMAEDecoder(nn.Module):
 
     def forward(self, batch_dict):
         cells = batch_dict["bev_mask_cells"].long()  # (b, cell_y, cell_x)
-        feats, decoded = self._cell_features(batch_dict["spatial_features"], cells)
+        feats, decoded = self._cell_features(batch_dict, cells)
         if self.coord_head is not None:
             batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
         if self.density_head is not None:

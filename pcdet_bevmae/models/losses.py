@@ -3,24 +3,50 @@ import torch
 import torch.nn.functional as F
 
 
+def _nearest_pairs(pred, gt, gt_cell):
+    """Without gradients: for each target point the index of its nearest prediction in its cell [N], and for each
+    prediction (cell, l) the index of its nearest target point in that cell [M, L] (N where the cell has none).
+    The [N, L] squared distances are built one coordinate at a time; no [N, L, 3] tensor is kept."""
+    num_cells, num_pred, _ = pred.shape
+    num_gt = gt.shape[0]
+    with torch.no_grad():
+        sq_dist = gt.new_zeros(num_gt, num_pred)
+        for d in range(3):
+            sq_dist += (gt[:, d:d + 1] - pred[:, :, d][gt_cell]) ** 2
+        nearest_pred = sq_dist.argmin(dim=1)
+        index = gt_cell.unsqueeze(1).expand(-1, num_pred)
+        best = torch.full((num_cells, num_pred), float("inf"), dtype=sq_dist.dtype, device=pred.device)
+        best = best.scatter_reduce(0, index, sq_dist, reduce="amin", include_self=True)
+        rows = torch.arange(num_gt, device=pred.device).unsqueeze(1).expand(-1, num_pred)
+        candidates = torch.where(sq_dist == best[gt_cell], rows, torch.full_like(rows, num_gt))
+        nearest_gt = torch.full((num_cells, num_pred), num_gt, dtype=torch.long, device=pred.device)
+        nearest_gt = nearest_gt.scatter_reduce(0, index, candidates, reduce="amin", include_self=True)
+    return nearest_pred, nearest_gt
+
+
 def masked_chamfer(pred, gt, gt_cell):
     """Mean over cells of the two-sided Chamfer distance (mean-min squared L2 each way).
 
     pred: [M, L, 3] predicted points per cell; gt: [N, 3] target points; gt_cell: [N] long, the cell of each
-    target point, in 0..M-1, every cell holding at least one point. Cost O(N * L); nothing is padded.
+    target point, in 0..M-1, every cell holding at least one point (a cell without any contributes 0). Cost
+    O(N * L); nothing is padded.
+
+    The nearest pairs are found without gradients, then the loss is evaluated on those pairs only: the same value
+    and the same gradient as differentiating through the minima (away from exact ties), while autograd keeps
+    O(N + M * L) values instead of the O(N * L * 3) differences of every pair.
     """
     num_cells, num_pred, _ = pred.shape
     gt_cell = gt_cell.long()
-    sq_dist = ((gt.unsqueeze(1) - pred[gt_cell]) ** 2).sum(dim=-1)  # [N, L]
+    nearest_pred, nearest_gt = _nearest_pairs(pred, gt, gt_cell)
 
     gt_count = torch.bincount(gt_cell, minlength=num_cells).clamp_min(1).to(pred.dtype)
-    gt_to_pred = torch.zeros(num_cells, dtype=pred.dtype, device=pred.device)
-    gt_to_pred = gt_to_pred.index_add(0, gt_cell, sq_dist.min(dim=1).values) / gt_count
+    gt_sq = ((gt - pred[gt_cell, nearest_pred]) ** 2).sum(dim=1)                        # [N]
+    gt_to_pred = torch.zeros(num_cells, dtype=pred.dtype, device=pred.device).index_add(0, gt_cell, gt_sq) / gt_count
 
-    index = gt_cell.unsqueeze(1).expand(-1, num_pred)
-    pred_min = torch.zeros(num_cells, num_pred, dtype=pred.dtype, device=pred.device)
-    pred_min = pred_min.scatter_reduce(0, index, sq_dist, reduce="amin", include_self=False)
-    pred_to_gt = pred_min.mean(dim=1)
+    has_gt = nearest_gt < gt.shape[0]
+    gt_ext = torch.cat([gt, gt.new_zeros(1, 3)])
+    pred_sq = ((pred - gt_ext[nearest_gt]) ** 2).sum(dim=-1) * has_gt                   # [M, L]
+    pred_to_gt = pred_sq.mean(dim=1)
     return (gt_to_pred + pred_to_gt).mean()
 
 

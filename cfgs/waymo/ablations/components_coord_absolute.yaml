@@ -1,0 +1,36 @@
+# BEV-MAE ablation, Component table, row 'Coord. (w/o norm)', LT on (paper: 65.66 / 63.09 L2 mAP / APH).
+# Chamfer on metric offsets to the cell centre (COORD_TARGET: absolute); no density term.
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+
+# DATA_PROCESSOR is a list, and lists replace the base's wholesale: the steps of cfgs/dataset_configs/
+# waymo_dataset.yaml are restated, only the masking step differs.
+DATA_CONFIG:
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {
+            'train': True,
+            'test': True
+          }
+
+        - NAME: transform_points_to_voxels
+          VOXEL_SIZE: [0.1, 0.1, 0.15]
+          MAX_POINTS_PER_VOXEL: 5
+          MAX_NUMBER_OF_VOXELS: {
+            'train': 150000,
+            'test': 150000
+          }
+
+        - NAME: bev_mae_masking
+          MASK_RATIO: 0.7
+          BEV_STRIDE: 8
+          CELL_SIZE: [0.8, 0.8]
+          COORD_TARGET: absolute
+          DENSITY_TARGET: occupied_volume
+
+MODEL:
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 0.0

@@ -1,0 +1,8 @@
+# BEV-MAE ablation, Component table, row 'Coord. (w norm)', LT on (paper: 66.20 / 63.71).
+# Chamfer on normalized offsets (the default target); no density term.
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+
+MODEL:
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 0.0

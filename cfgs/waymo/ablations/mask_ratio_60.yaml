@@ -1,0 +1,31 @@
+# BEV-MAE ablation, Masking-ratio table, row 60% (paper: 66.62 / 64.13).
+# MASK_RATIO: 0.6 of each sample's non-empty BEV cells.
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+
+# DATA_PROCESSOR is a list, and lists replace the base's wholesale: the steps of cfgs/dataset_configs/
+# waymo_dataset.yaml are restated, only the masking step differs.
+DATA_CONFIG:
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {
+            'train': True,
+            'test': True
+          }
+
+        - NAME: transform_points_to_voxels
+          VOXEL_SIZE: [0.1, 0.1, 0.15]
+          MAX_POINTS_PER_VOXEL: 5
+          MAX_NUMBER_OF_VOXELS: {
+            'train': 150000,
+            'test': 150000
+          }
+
+        - NAME: bev_mae_masking
+          MASK_RATIO: 0.6
+          BEV_STRIDE: 8
+          CELL_SIZE: [0.8, 0.8]
+          COORD_TARGET: normalized
+          DENSITY_TARGET: occupied_volume

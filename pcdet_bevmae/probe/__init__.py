@@ -1,0 +1,14 @@
+"""A transfer check that runs on a laptop: probe a frozen encoder's BEV features with a small supervised head.
+
+The encoder (VFE + backbone_3d + HeightCompression) is taken from a pre-training checkpoint or left at random
+init, frozen, and run once per frame, masking and augmentation off. A two-layer conv head is trained on the cached
+BEV maps to predict one CenterPoint-style center heatmap per class (plus a sub-cell offset); the peaks it predicts
+on held-out frames are matched to the true box centers within 1 m and 2 m, giving a per-class average precision
+and their mean, `probe_map`. Pre-trained and random encoders go through the same frames, seeds and head.
+
+- `targets`: the BEV grid and the Gaussian heatmap / offset targets
+- `metrics`: peak decoding and center-distance AP
+- `features`: the frozen encoder, probe datasets, labels and the BEV feature cache
+- `head`: the probe head and its loss
+- `run`: the protocol, the table and `tools/probe.py`'s command line
+"""

@@ -1,0 +1,287 @@
+"""The frozen encoder, the probe's frames and labels, and the BEV features computed once per frame.
+
+Frames are read by the project's own readers with the pre-training config's geometry and point features, but
+with the masking step removed (the VFE never sees `voxel_masked`), augmentation off and point shuffling off.
+
+- processed Waymo (`DATASET: WaymoDataset`, also the demo scenes): probe-training frames from the train split,
+  held-out frames from the val split (DATA_SPLIT); labels from each info's `annos` (`name`, `gt_boxes_lidar`,
+  `num_points_in_gt`).
+- nuScenes (`DATASET: NuScenesDataset`, OpenPCDet's info files): labels from each info's `gt_boxes` [N, 9] and
+  `gt_names` (`num_lidar_pts` for the point filter). When both INFO_PATH lists hold frames, train and val come
+  from them; when only one does (a single annotated scene), its frames are ordered by timestamp and the last
+  `val_frames` (default a third) are held out, the earlier ones train the head.
+
+Boxes with fewer than `min_points` lidar points are dropped from both training targets and evaluation (a lidar
+probe cannot see them). When fewer frames are asked for than a split has, they are spread evenly over it.
+"""
+import copy
+import hashlib
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import to_plain
+from ..datasets.dataset import collate_batch
+from ..engine.checkpoint import load_checkpoint
+from ..engine.trainer import load_data_to_device
+from ..schema import MASKING_STEPS
+
+MASKING_STEP_NAMES = tuple(MASKING_STEPS.values())
+ENCODER_PREFIXES = ("vfe.", "backbone_3d.", "map_to_bev_module.")
+
+
+class ProbeError(ValueError):
+    """The probe cannot run as asked; the message says what to change."""
+
+
+# ----------------------------------------------------------------------------- data
+
+def probe_data_config(data_cfg, data_path=None):
+    """A copy of DATA_CONFIG for probing: DATA_PATH replaced, masking steps removed, no augmentation, no
+    shuffling."""
+    data_cfg = copy.deepcopy(data_cfg)
+    if data_path is not None:
+        data_cfg.DATA_PATH = str(data_path)
+    data_cfg.DATA_PROCESSOR = [step for step in data_cfg.get("DATA_PROCESSOR", [])
+                               if step.get("NAME") not in MASKING_STEP_NAMES]
+    for step in data_cfg.DATA_PROCESSOR:
+        if step.get("NAME") == "shuffle_points":
+            step.SHUFFLE_ENABLED = {"train": False, "test": False}
+    if "DATA_AUGMENTOR" in data_cfg:
+        data_cfg.DATA_AUGMENTOR.AUG_CONFIG_LIST = []
+    return data_cfg
+
+
+@dataclass
+class FrameSet:
+    dataset: object
+    indices: list
+    kind: str  # "waymo" | "nuscenes"
+
+    def __len__(self):
+        return len(self.indices)
+
+    def info(self, k):
+        return self.dataset.infos[self.indices[k]]
+
+    def frame_id(self, k):
+        info = self.info(k)
+        return str(info.get("frame_id") or info.get("token") or Path(info.get("lidar_path", str(k))).stem)
+
+
+def spread(available, wanted):
+    """`wanted` indices of range(available), evenly spread (all of them when wanted is None or too many)."""
+    if wanted is None or wanted >= available:
+        return list(range(available))
+    if wanted < 1:
+        raise ProbeError(f"asked for {wanted} frames: at least 1")
+    return sorted(set(np.round(np.linspace(0, available - 1, wanted)).astype(int).tolist()))
+
+
+def _waymo_split(data_cfg, mode):
+    from ..datasets.waymo import WaymoDataset
+
+    cfg = copy.deepcopy(data_cfg)
+    cfg.DATA_SPLIT = dict(cfg.DATA_SPLIT, test=cfg.DATA_SPLIT[mode])
+    cfg.SAMPLED_INTERVAL = dict(cfg.SAMPLED_INTERVAL, test=cfg.SAMPLED_INTERVAL[mode])
+    return WaymoDataset(cfg, class_names=None, training=False, root_path=cfg.DATA_PATH)
+
+
+def _nuscenes_dataset(data_cfg, files):
+    from ..datasets.nuscenes import NuScenesDataset
+
+    cfg = copy.deepcopy(data_cfg)
+    cfg.INFO_PATH = dict(cfg.INFO_PATH, test=list(files))
+    cfg.SAMPLED_INTERVAL = {"train": 1, "test": 1}
+    return NuScenesDataset(cfg, class_names=None, training=False, root_path=cfg.DATA_PATH)
+
+
+def _nonempty_info_files(data_cfg, mode):
+    root = Path(data_cfg.DATA_PATH) / data_cfg.get("VERSION", "v1.0-trainval")
+    found = []
+    for name in data_cfg.INFO_PATH.get(mode, []):
+        path = root / name
+        if path.is_file():
+            with open(path, "rb") as f:
+                if len(pickle.load(f)):
+                    found.append(name)
+    return found
+
+
+def _all_frames(data_cfg, kind):
+    """One dataset holding every frame of a DATA_PATH (train split, then val split)."""
+    if kind == "WaymoDataset":
+        first, second = _waymo_split(data_cfg, "train"), _waymo_split(data_cfg, "test")
+        seen = {info["frame_id"] for info in first.infos}
+        first.infos = first.infos + [info for info in second.infos if info["frame_id"] not in seen]
+        return first
+    files = list(dict.fromkeys(_nonempty_info_files(data_cfg, "train") + _nonempty_info_files(data_cfg, "test")))
+    if not files:
+        raise ProbeError(f"no nuScenes info file with frames under {data_cfg.DATA_PATH}")
+    return _nuscenes_dataset(data_cfg, files)
+
+
+def open_frames(data_cfg, train_frames=None, val_frames=None, val_data_path=None):
+    """(train FrameSet, val FrameSet) of a probe data config. With `val_data_path`, the held-out frames are all
+    the frames (every split) of that DATA_PATH, read with the same config, and the head trains on the train split
+    of DATA_PATH."""
+    kind = data_cfg.get("DATASET")
+    if val_data_path is not None:
+        train, _ = open_frames(data_cfg, train_frames, 1)
+        other = copy.deepcopy(data_cfg)
+        other.DATA_PATH = str(val_data_path)
+        held = _all_frames(other, kind)
+        return train, FrameSet(held, spread(len(held), val_frames), train.kind)
+    if kind == "WaymoDataset":
+        train_set, val_set = _waymo_split(data_cfg, "train"), _waymo_split(data_cfg, "test")
+        if not any("annos" in info for info in train_set.infos):
+            raise ProbeError(f"{data_cfg.DATA_PATH}: the infos carry no 'annos' (boxes); the probe needs labelled "
+                             "frames (tools/make_demo_data.py writes them unless --no_annos)")
+        return (FrameSet(train_set, spread(len(train_set), train_frames), "waymo"),
+                FrameSet(val_set, spread(len(val_set), val_frames), "waymo"))
+    if kind == "NuScenesDataset":
+        train_files = _nonempty_info_files(data_cfg, "train")
+        val_files = _nonempty_info_files(data_cfg, "test")
+        if train_files and val_files:
+            train_set, val_set = _nuscenes_dataset(data_cfg, train_files), _nuscenes_dataset(data_cfg, val_files)
+            train_idx, val_idx = spread(len(train_set), train_frames), spread(len(val_set), val_frames)
+        else:
+            files = list(dict.fromkeys(train_files + val_files))
+            if not files:
+                raise ProbeError(f"no nuScenes info file with frames under {data_cfg.DATA_PATH}/"
+                                 f"{data_cfg.get('VERSION')} (INFO_PATH {to_plain(data_cfg.INFO_PATH)})")
+            train_set = val_set = _nuscenes_dataset(data_cfg, files)
+            order = sorted(range(len(train_set)), key=lambda i: train_set.infos[i].get("timestamp", i))
+            n_val = val_frames if val_frames is not None else max(1, len(order) // 3)
+            if n_val >= len(order):
+                raise ProbeError(f"--val_frames {n_val}: only {len(order)} frames, some must train the head")
+            held, rest = order[len(order) - n_val:], order[:len(order) - n_val]
+            train_idx = [rest[i] for i in spread(len(rest), train_frames)]
+            val_idx = held
+        if "gt_boxes" not in train_set.infos[train_idx[0]]:
+            raise ProbeError("the nuScenes infos carry no gt_boxes / gt_names; build them with boxes")
+        return FrameSet(train_set, train_idx, "nuscenes"), FrameSet(val_set, val_idx, "nuscenes")
+    raise ProbeError(f"DATA_CONFIG.DATASET = {kind!r}: the probe reads labelled WaymoDataset (processed Waymo, demo "
+                     "scenes) or NuScenesDataset infos")
+
+
+def frame_boxes(frames, k, class_names, min_points=1):
+    """(boxes [K, 7] x, y, z, l, w, h, heading, labels [K] index into class_names) of frame k."""
+    info = frames.info(k)
+    if frames.kind == "waymo":
+        annos = info.get("annos")
+        if annos is None:
+            return np.zeros((0, 7)), np.zeros(0, dtype=np.int64)
+        boxes, names = np.asarray(annos["gt_boxes_lidar"]), np.asarray(annos["name"])
+        points = annos.get("num_points_in_gt")
+    else:
+        boxes, names = np.asarray(info["gt_boxes"]), np.asarray(info["gt_names"])
+        points = info.get("num_lidar_pts")
+    boxes = boxes.reshape(-1, boxes.shape[-1] if boxes.size else 7)[:, :7].astype(np.float64)
+    lookup = {name: i for i, name in enumerate(class_names)}
+    labels = np.array([lookup.get(str(n), -1) for n in names], dtype=np.int64)
+    keep = labels >= 0
+    if points is not None and min_points > 0:
+        keep &= np.asarray(points).reshape(-1) >= min_points
+    return boxes[keep], labels[keep]
+
+
+# ----------------------------------------------------------------------------- encoder
+
+def build_probe_model(cfg, dataset, seed=0):
+    """The pre-training network of `cfg.MODEL` at random init drawn from `seed` (the encoder is built first, so
+    its weights depend on the seed alone)."""
+    from ..models import build_network
+
+    torch.manual_seed(seed)
+    return build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
+
+
+def encoder_modules(model):
+    """VFE, backbone_3d and HeightCompression of a BEVMAE (or VoxelMAE, which has no map-to-BEV: a stock
+    HeightCompression is added) network."""
+    from ..models.map_to_bev import HeightCompression
+
+    to_bev = getattr(model, "map_to_bev_module", None)
+    if to_bev is None:
+        from easydict import EasyDict
+
+        to_bev = HeightCompression(EasyDict(NAME="HeightCompression", NUM_BEV_FEATURES=256))
+    return [model.vfe, model.backbone_3d, to_bev]
+
+
+def load_encoder_weights(model, ckpt_path, logger=None):
+    """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model`; every
+    backbone_3d weight must be there with its shape. Returns the number of tensors loaded."""
+    state = load_checkpoint(ckpt_path)["model_state"]
+    target = model.state_dict()
+    wanted = {k: v for k, v in target.items() if k.startswith(ENCODER_PREFIXES)}
+    missing = [k for k in wanted if k.startswith("backbone_3d.") and k not in state]
+    mismatched = [(k, tuple(wanted[k].shape), tuple(state[k].shape)) for k in wanted
+                  if k in state and tuple(state[k].shape) != tuple(wanted[k].shape)]
+    if missing or mismatched:
+        lines = [f"  {k}: absent" for k in missing[:5]] + [f"  {k}: model {a}, checkpoint {b}"
+                                                          for k, a, b in mismatched[:5]]
+        raise ProbeError(f"{ckpt_path}: {len(missing)} encoder weights missing and {len(mismatched)} of another "
+                         "shape; the checkpoint does not fit the encoder of --cfg_file:\n" + "\n".join(lines))
+    loaded = {k: state[k] for k in wanted if k in state}
+    model.load_state_dict(loaded, strict=False)
+    if logger is not None:
+        logger(f"loaded {len(loaded)}/{len(wanted)} encoder tensors from {ckpt_path}")
+    return len(loaded)
+
+
+def freeze(model):
+    """Eval mode (BatchNorm uses its running statistics and does not update them) and no gradients."""
+    model.eval()
+    for param in model.parameters():
+        param.requires_grad_(False)
+    return model
+
+
+@torch.no_grad()
+def encode_frame(modules, sample, device="cpu"):
+    """BEV map [C, H, W] (float32, CPU) of one prepared sample."""
+    batch = load_data_to_device(collate_batch([sample]), device)
+    if "voxel_masked" in batch:
+        raise ProbeError("the probe's data pipeline produced 'voxel_masked': masking must be off when probing")
+    for module in modules:
+        if module.training:
+            raise ProbeError(f"{type(module).__name__} is in training mode; freeze() the encoder first")
+        batch = module(batch)
+    return batch["spatial_features"][0].float().cpu()
+
+
+def file_digest(path):
+    sha = hashlib.sha1()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return sha.hexdigest()[:16]
+
+
+def config_digest(*parts):
+    return hashlib.sha1(json.dumps([to_plain(p) for p in parts], sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def extract_features(modules, frames, cache_dir=None, encoder_key=None, device="cpu"):
+    """[N, C, H, W] float32 BEV maps of the frames, computed once: with `cache_dir`, read from / written to
+    `cache_dir/<encoder_key>/<frame_id>.npy`."""
+    folder = Path(cache_dir) / encoder_key if cache_dir is not None else None
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+    maps = []
+    for k in range(len(frames)):
+        path = folder / f"{frames.frame_id(k)}.npy" if folder is not None else None
+        if path is not None and path.is_file():
+            maps.append(torch.from_numpy(np.load(path)))
+            continue
+        bev = encode_frame(modules, frames.dataset[frames.indices[k]], device)
+        if path is not None:
+            np.save(path, bev.numpy())
+        maps.append(bev)
+    return torch.stack(maps)

@@ -1,0 +1,351 @@
+"""The probe protocol and `tools/probe.py`'s command line.
+
+    python tools/probe.py --cfg_file CFG --data DATA_PATH (--ckpt CKPT | --random | --compare CKPT)
+                          [--train_frames N --val_frames M --epochs E --seed S --seeds K] [--set KEY VALUE ...]
+
+Per seed s (S, S+1, ..., S+K-1): the head is initialised and its batches ordered from s; a random encoder is
+drawn from s too (so the random row's spread includes the spread of random inits), while a checkpoint's encoder is
+the same for every seed. Both encoders see the same frames and the same head. With --compare the table also
+holds the paired difference (pre-trained minus random, per seed), and the last line is the pre-trained
+encoder's `probe_map` (mean over classes and over the 1 m and 2 m thresholds).
+"""
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file
+from ..engine.checkpoint import CheckpointError
+from .features import (ProbeError, build_probe_model, config_digest, encoder_modules, extract_features,
+                       file_digest, frame_boxes, freeze, load_encoder_weights, open_frames, probe_data_config)
+from .head import ProbeHead, focal_loss, offset_loss
+from .metrics import THRESHOLDS, decode_peaks, evaluate
+from .targets import BEV_STRIDE, BevGrid, build_targets
+
+
+def log(message):
+    print(message, flush=True)
+
+
+# ----------------------------------------------------------------------------- protocol pieces
+
+def frame_targets(frames, grid, class_names, min_radius=1, min_points=1):
+    out = []
+    for k in range(len(frames)):
+        boxes, labels = frame_boxes(frames, k, class_names, min_points)
+        out.append(build_targets(grid, boxes, labels, len(class_names), min_radius))
+    return out
+
+
+def truths_of(targets, num_classes):
+    """Per frame, per class, the true centers [G, 2] (metres)."""
+    return [[t.centers_xy[t.centers[:, 0] == c] for c in range(num_classes)] for t in targets]
+
+
+def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_size=4, hidden=64,
+               predict_offset=True):
+    """A ProbeHead trained on cached features [N, C, H, W]; returns (head, per-epoch mean losses)."""
+    torch.manual_seed(seed)
+    head = ProbeHead(features.shape[1], num_classes, hidden=hidden, predict_offset=predict_offset)
+    head.set_normalization(features.mean(dim=(0, 2, 3)), features.std(dim=(0, 2, 3)))
+    heat = torch.from_numpy(np.stack([t.heatmap for t in targets]))
+    optimizer = torch.optim.Adam(head.parameters(), lr=lr)
+    order_gen = torch.Generator().manual_seed(seed)
+    history = []
+    head.train()
+    for _ in range(epochs):
+        order = torch.randperm(len(features), generator=order_gen)
+        losses = []
+        for start in range(0, len(order), batch_size):
+            idx = order[start:start + batch_size]
+            centers = [np.column_stack([np.full(len(targets[i].centers), b), targets[i].centers])
+                       for b, i in enumerate(idx.tolist())]
+            centers = torch.from_numpy(np.concatenate(centers).astype(np.int64)).reshape(-1, 4)
+            offsets = torch.from_numpy(np.concatenate([targets[i].offsets for i in idx.tolist()])).reshape(-1, 2)
+            logits, offset = head(features[idx])
+            num_pos = len(centers)
+            loss = focal_loss(logits, heat[idx], num_pos)
+            if predict_offset:
+                loss = loss + offset_loss(offset, centers, offsets, num_pos)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+        history.append(float(np.mean(losses)))
+    head.eval()
+    return head, history
+
+
+@torch.no_grad()
+def predict(head, features, grid, top_k=50, batch_size=8):
+    preds = []
+    for start in range(0, len(features), batch_size):
+        logits, offset = head(features[start:start + batch_size])
+        scores = torch.sigmoid(logits)
+        for b in range(len(scores)):
+            preds.append(decode_peaks(scores[b], grid, None if offset is None else offset[b], top_k=top_k))
+    return preds
+
+
+def probe_once(train_feats, train_targets, val_feats, val_truths, grid, class_names, seed, opts):
+    head, history = train_head(train_feats, train_targets, len(class_names), seed, epochs=opts.epochs, lr=opts.lr,
+                               batch_size=opts.batch_size, hidden=opts.hidden, predict_offset=not opts.no_offset)
+    result = evaluate(predict(head, val_feats, grid, top_k=opts.top_k), val_truths, class_names, THRESHOLDS)
+    result["loss_first_epoch"], result["loss_last_epoch"] = history[0], history[-1]
+    return result
+
+
+# ----------------------------------------------------------------------------- encoders
+
+class ProbeSetup:
+    """Config, frames, targets and grid shared by every encoder of one probe run."""
+
+    def __init__(self, cfg, data_path, opts):
+        self.cfg = cfg
+        self.opts = opts
+        self.class_names = list(opts.classes.split(",")) if opts.classes else list(cfg.CLASS_NAMES)
+        self.data_cfg = probe_data_config(cfg.DATA_CONFIG, data_path)
+        self.train, self.val = open_frames(self.data_cfg, opts.train_frames, opts.val_frames, opts.val_data)
+        ds = self.train.dataset
+        self.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, BEV_STRIDE)
+        self.train_targets = frame_targets(self.train, self.grid, self.class_names, opts.min_radius, opts.min_points)
+        self.val_targets = frame_targets(self.val, self.grid, self.class_names, opts.min_radius, opts.min_points)
+        self.val_truths = truths_of(self.val_targets, len(self.class_names))
+        self.counts = {name: (int(sum((t.centers[:, 0] == c).sum() for t in self.train_targets)),
+                              int(sum((t.centers[:, 0] == c).sum() for t in self.val_targets)))
+                       for c, name in enumerate(self.class_names)}
+        self.feature_seconds = 0.0
+        self.head_seconds = 0.0
+
+    def encoder(self, ckpt=None, seed=0):
+        """(frozen model, cache key) for a checkpoint, or a random init drawn from `seed`."""
+        model = build_probe_model(self.cfg, self.train.dataset, seed=seed)
+        if ckpt is not None:
+            load_encoder_weights(model, ckpt, logger=log)
+            key = "ckpt-" + file_digest(ckpt)
+        else:
+            key = f"random-seed{seed}"
+        key += "-" + config_digest(self.cfg.MODEL, self.data_cfg)
+        return freeze(model), key
+
+    def features(self, model, key):
+        start = time.time()
+        modules = encoder_modules(model)
+        train = extract_features(modules, self.train, self.opts.cache_dir, key)
+        val = extract_features(modules, self.val, self.opts.cache_dir, key)
+        self.feature_seconds += time.time() - start
+        if train.shape[-2:] != (self.grid.height, self.grid.width):
+            self.grid = BevGrid.from_range(self.train.dataset.point_cloud_range, self.train.dataset.voxel_size,
+                                           BEV_STRIDE, shape=tuple(train.shape[-2:]))
+            self.train_targets = frame_targets(self.train, self.grid, self.class_names, self.opts.min_radius,
+                                               self.opts.min_points)
+            self.val_targets = frame_targets(self.val, self.grid, self.class_names, self.opts.min_radius,
+                                             self.opts.min_points)
+            self.val_truths = truths_of(self.val_targets, len(self.class_names))
+        return train, val
+
+    def probe(self, train_feats, val_feats, seed):
+        start = time.time()
+        result = probe_once(train_feats, self.train_targets, val_feats, self.val_truths, self.grid, self.class_names,
+                            seed, self.opts)
+        self.head_seconds += time.time() - start
+        return result
+
+
+def run_encoder(setup, ckpt, seeds):
+    """Per-seed results of one encoder: a checkpoint (features once) or random inits (one per seed)."""
+    results = []
+    if ckpt is not None:
+        model, key = setup.encoder(ckpt=ckpt)
+        train, val = setup.features(model, key)
+        for seed in seeds:
+            results.append(setup.probe(train, val, seed))
+            log(f"  seed {seed}: probe_map {results[-1]['probe_map']:.4f}")
+        return results
+    for seed in seeds:
+        model, key = setup.encoder(seed=seed)
+        train, val = setup.features(model, key)
+        results.append(setup.probe(train, val, seed))
+        log(f"  seed {seed}: probe_map {results[-1]['probe_map']:.4f}")
+    return results
+
+
+# ----------------------------------------------------------------------------- report
+
+def _stats(values):
+    values = np.asarray([v for v in values], dtype=np.float64)
+    if np.isnan(values).any():
+        return float("nan"), float("nan")
+    return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0
+
+
+def _cell(values, signed=False):
+    mean, std = _stats(values)
+    if np.isnan(mean):
+        return f"{'n/a':>15s}"
+    text = f"{mean:+.3f}" if signed else f"{mean:.3f}"
+    return f"{text} ± {std:.3f}".rjust(15)
+
+
+def summarize(results):
+    """{key: per-seed values} for each class and threshold, the means and probe_map."""
+    out = {}
+    names = list(results[0]["ap"])
+    for name in names:
+        for t in THRESHOLDS:
+            out[(name, t)] = [r["ap"][name][t] for r in results]
+    for t in THRESHOLDS:
+        out[("mean", t)] = [r["mean"][t] for r in results]
+    out["probe_map"] = [r["probe_map"] for r in results]
+    return out
+
+
+def format_table(setup, rows, seeds):
+    """rows: list of (label, summary, signed)."""
+    lines = []
+    width = max([len(name) for name in setup.class_names] + [5]) + 2
+    head = f"{'encoder':<12s}{'class':<{width}s}{'train':>7s}{'val':>6s}" + "".join(
+        f"{f'AP@{t:g}m':>17s}" for t in THRESHOLDS) + f"{'mean':>17s}"
+    lines.append(head)
+    lines.append("-" * len(head))
+    for label, summary, signed in rows:
+        for name in setup.class_names:
+            n_train, n_val = setup.counts[name]
+            aps = [summary[(name, t)] for t in THRESHOLDS]
+            per_seed_mean = np.nanmean(np.asarray(aps, dtype=np.float64), axis=0) if n_val else [float("nan")]
+            lines.append(f"{label:<12s}{name:<{width}s}{n_train:>7d}{n_val:>6d}"
+                         + "".join(f"  {_cell(v, signed)}" for v in aps) + f"  {_cell(per_seed_mean, signed)}")
+        lines.append(f"{label:<12s}{'mean':<{width}s}{'':>7s}{'':>6s}"
+                     + "".join(f"  {_cell(summary[('mean', t)], signed)}" for t in THRESHOLDS)
+                     + f"  {_cell(summary['probe_map'], signed)}")
+        lines.append("")
+    lines.append(f"mean ± std over {len(seeds)} seed(s) {list(seeds)}; 'mean' column = (AP@1m + AP@2m) / 2; "
+                 "classes without held-out boxes are n/a and left out of the means")
+    return "\n".join(lines)
+
+
+def paired_difference(a, b):
+    return {key: [x - y for x, y in zip(a[key], b[key])] for key in a}
+
+
+# ----------------------------------------------------------------------------- command line
+
+def build_parser():
+    parser = argparse.ArgumentParser(description="Probe a frozen BEV-MAE encoder with a small center-heatmap head "
+                                                 "(pre-trained vs random init)")
+    parser.add_argument("--cfg_file", required=True, help="the pre-training config (model, geometry, features)")
+    parser.add_argument("--data", default=None, help="DATA_PATH of labelled frames (default: the config's)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--ckpt", default=None, help="probe the encoder of this checkpoint")
+    which.add_argument("--random", action="store_true", help="probe a randomly initialised encoder")
+    which.add_argument("--compare", default=None, metavar="CKPT", help="probe CKPT and random init side by side")
+    parser.add_argument("--train_frames", type=int, default=None, help="frames training the head (default: all)")
+    parser.add_argument("--val_frames", type=int, default=None, help="held-out frames (default: all)")
+    parser.add_argument("--val_data", default=None,
+                        help="take the held-out frames from every split of this DATA_PATH instead (e.g. scenes "
+                             "generated with another seed); the head then trains on --data's train split")
+    parser.add_argument("--epochs", type=int, default=40, help="head training epochs")
+    parser.add_argument("--seed", type=int, default=0, help="first seed")
+    parser.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed + 1, ...)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="head learning rate (Adam)")
+    parser.add_argument("--batch_size", type=int, default=4)
+    parser.add_argument("--hidden", type=int, default=64, help="head hidden channels")
+    parser.add_argument("--min_radius", type=int, default=1, help="smallest Gaussian window half-size, cells")
+    parser.add_argument("--min_points", type=int, default=1, help="drop boxes with fewer lidar points")
+    parser.add_argument("--top_k", type=int, default=50, help="peaks kept per class and frame")
+    parser.add_argument("--no_offset", action="store_true", help="no sub-cell offset head (peaks at cell centers)")
+    parser.add_argument("--classes", default=None, help="comma-separated classes to probe (default CLASS_NAMES)")
+    parser.add_argument("--cache_dir", default=None, help="keep BEV features as .npy here (default: in memory)")
+    parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
+                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
+    return parser
+
+
+def load_cfg(args):
+    from ..schema import validate_config
+
+    try:
+        cfg = cfg_from_yaml_file(args.cfg_file)
+        if args.set_cfgs:
+            cfg_from_list(args.set_cfgs, cfg)
+        if cfg.MODEL.get("NAME") not in ("BEVMAE", "VoxelMAE"):
+            raise ConfigError(f"MODEL.NAME {cfg.MODEL.get('NAME')!r}: give the pre-training config")
+        validate_config(cfg)
+    except ConfigError as err:
+        raise SystemExit(f"config error in {args.cfg_file}: {err}")
+    return cfg
+
+
+def resolve_data(args, cfg, path=None):
+    from ..datasets import resolve_data_path
+    from ..engine.train_cli import project_root
+
+    return resolve_data_path(path or args.data or cfg.DATA_CONFIG.DATA_PATH, project_root(args.cfg_file))
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    if args.seeds < 1 or args.epochs < 1:
+        raise SystemExit("--seeds and --epochs must be positive")
+    cfg = load_cfg(args)
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    start = time.time()
+    try:
+        if args.val_data:
+            args.val_data = str(resolve_data(args, cfg, args.val_data))
+        setup = ProbeSetup(cfg, resolve_data(args, cfg), args)
+    except (ProbeError, FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"probe: {err}")
+    grid = setup.grid
+    held = f" (from {args.val_data})" if args.val_data else ""
+    log(f"probe: {setup.data_cfg.DATA_PATH} ({setup.train.kind}), {len(setup.train)} train / {len(setup.val)} "
+        f"held-out frames{held}, BEV {grid.height} x {grid.width} cells of {grid.cell_x:.2f} m, classes "
+        f"{setup.class_names}; head 2 x conv3x3 (-> {args.hidden} -> {len(setup.class_names)} heatmaps"
+        f"{'' if args.no_offset else ' + 2 offsets'}), {args.epochs} epochs, seeds {seeds}")
+
+    runs = []
+    try:
+        if args.compare or args.ckpt:
+            ckpt = args.compare or args.ckpt
+            log(f"pre-trained encoder {ckpt}")
+            runs.append(("pretrained", run_encoder(setup, ckpt, seeds)))
+        if args.compare or args.random:
+            log("random-init encoder")
+            runs.append(("random", run_encoder(setup, None, seeds)))
+    except (ProbeError, CheckpointError, FileNotFoundError) as err:
+        raise SystemExit(f"probe: {err}")
+
+    summaries = [(label, summarize(results), False) for label, results in runs]
+    rows = list(summaries)
+    if len(summaries) == 2:
+        rows.append(("difference", paired_difference(summaries[0][1], summaries[1][1]), True))
+    log("")
+    log(format_table(setup, rows, seeds))
+    log(f"time: features {setup.feature_seconds:.0f} s, heads {setup.head_seconds:.0f} s, "
+        f"total {time.time() - start:.0f} s")
+    if args.json:
+        payload = {"seeds": seeds, "train_frames": len(setup.train), "val_frames": len(setup.val),
+                   "counts": setup.counts, "args": vars(args),
+                   "results": {label: [_jsonable(r) for r in results] for label, results in runs}}
+        Path(args.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    final = {label: summary for label, summary, _ in rows}
+    if "difference" in final:
+        log(f"probe_map_random={_stats(final['random']['probe_map'])[0]:.4f}")
+        log(f"probe_map_difference={_stats(final['difference']['probe_map'])[0]:+.4f}")
+    log(f"probe_map={_stats(rows[0][1]['probe_map'])[0]:.4f}")
+    return {label: results for label, results in runs}
+
+
+def _jsonable(result):
+    return {"ap": {name: {str(t): v for t, v in aps.items()} for name, aps in result["ap"].items()},
+            "mean": {str(t): v for t, v in result["mean"].items()}, "probe_map": result["probe_map"],
+            "loss_first_epoch": result["loss_first_epoch"], "loss_last_epoch": result["loss_last_epoch"]}
+
+
+if __name__ == "__main__":
+    sys.exit(main())

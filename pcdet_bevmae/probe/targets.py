@@ -1,0 +1,112 @@
+"""CenterPoint-style training targets on the encoder's BEV grid.
+
+The BEV map `spatial_features` [C, H, W] has rows along y and columns along x (the encoder's indices are z, y, x).
+Cell (row iy, column ix) covers x in [x_min + ix * cell_x, x_min + (ix + 1) * cell_x) and likewise for y, with
+cell = BEV stride (8) x voxel size.
+
+Per class a heatmap is 1 at the cell holding a box center and falls off as a Gaussian around it:
+
+    value(dx, dy) = exp(-(dx^2 + dy^2) / (2 sigma^2))    for |dx|, |dy| <= r (in cells), 0 beyond,
+    r = max(min_radius, floor(sqrt(l * w) / (2 * cell))),  sigma = (2 r + 1) / 6,
+
+i.e. the window reaches half the box's mean footprint extent (at least `min_radius` cells) and holds +-3 sigma.
+(A simpler rule than CenterPoint's IoU-based radius, with the same effect: bigger boxes, wider peaks.) Where the
+Gaussians of two boxes of one class overlap, the larger value is kept. The offset target of a center cell is the
+center's sub-cell position (fx - ix, fy - iy) in [0, 1), fx = (x - x_min) / cell_x.
+"""
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+BEV_STRIDE = 8
+
+
+@dataclass(frozen=True)
+class BevGrid:
+    x_min: float
+    y_min: float
+    cell_x: float
+    cell_y: float
+    width: int   # columns (x)
+    height: int  # rows (y)
+
+    @classmethod
+    def from_range(cls, point_cloud_range, voxel_size, stride=BEV_STRIDE, shape=None):
+        """The grid of an encoder with BEV stride `stride`; `shape` (H, W) as the feature map has it, else the
+        stride-2-three-times size of the voxel grid (ceil at each halving, as the padded convs give)."""
+        pcr = np.asarray(point_cloud_range, dtype=np.float64)
+        voxel = np.asarray(voxel_size, dtype=np.float64)
+        if shape is None:
+            cells = np.round((pcr[3:5] - pcr[0:2]) / voxel[:2]).astype(int)
+            for _ in range(int(round(math.log2(stride)))):
+                cells = -(-cells // 2)
+            shape = (int(cells[1]), int(cells[0]))
+        return cls(float(pcr[0]), float(pcr[1]), float(voxel[0] * stride), float(voxel[1] * stride),
+                   int(shape[1]), int(shape[0]))
+
+    def cell_of(self, x, y):
+        """Float cell coordinates (fx, fy) of metric positions."""
+        return (np.asarray(x, np.float64) - self.x_min) / self.cell_x, (np.asarray(y, np.float64) - self.y_min) / self.cell_y
+
+    def to_metric(self, fx, fy):
+        return self.x_min + np.asarray(fx, np.float64) * self.cell_x, self.y_min + np.asarray(fy, np.float64) * self.cell_y
+
+    def inside(self, x, y):
+        fx, fy = self.cell_of(x, y)
+        return (fx >= 0) & (fx < self.width) & (fy >= 0) & (fy < self.height)
+
+
+def gaussian_radius_cells(length, width, cell, min_radius=1):
+    """Window half-size r in cells: half the box's mean footprint extent sqrt(l * w), at least `min_radius`."""
+    return max(int(min_radius), int(math.floor(math.sqrt(max(length, 0.0) * max(width, 0.0)) / (2.0 * cell))))
+
+
+def draw_gaussian(heatmap, ix, iy, radius):
+    """Elementwise max of `heatmap` [H, W] with a Gaussian of window half-size `radius` peaking (1) at (iy, ix)."""
+    sigma = (2 * radius + 1) / 6.0
+    offsets = np.arange(-radius, radius + 1)
+    dy, dx = np.meshgrid(offsets, offsets, indexing="ij")
+    blob = np.exp(-(dx ** 2 + dy ** 2) / (2 * sigma ** 2))
+    h, w = heatmap.shape
+    y0, y1 = max(iy - radius, 0), min(iy + radius + 1, h)
+    x0, x1 = max(ix - radius, 0), min(ix + radius + 1, w)
+    if y0 >= y1 or x0 >= x1:
+        return heatmap
+    patch = blob[y0 - (iy - radius):y1 - (iy - radius), x0 - (ix - radius):x1 - (ix - radius)]
+    np.maximum(heatmap[y0:y1, x0:x1], patch, out=heatmap[y0:y1, x0:x1])
+    return heatmap
+
+
+@dataclass
+class Targets:
+    heatmap: np.ndarray      # [C, H, W] float32
+    centers: np.ndarray      # [K, 3] int64: class, row iy, column ix of each box inside the grid
+    offsets: np.ndarray      # [K, 2] float32: (fx - ix, fy - iy)
+    centers_xy: np.ndarray   # [K, 2] float64: metric x, y (the evaluation's ground truth)
+
+
+def build_targets(grid, boxes, labels, num_classes, min_radius=1):
+    """Targets of one frame. `boxes` [K, >=6] x, y, z, l, w, h (, heading ...); `labels` [K] class indices, < 0
+    for boxes of no probed class. Boxes whose center is outside the grid are left out."""
+    boxes = np.asarray(boxes, dtype=np.float64)
+    boxes = boxes.reshape(-1, boxes.shape[-1]) if boxes.size else np.zeros((0, 7))
+    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    heatmap = np.zeros((num_classes, grid.height, grid.width), dtype=np.float32)
+    centers, offsets, xy = [], [], []
+    cell = 0.5 * (grid.cell_x + grid.cell_y)
+    for box, label in zip(boxes, labels):
+        if label < 0 or label >= num_classes:
+            continue
+        fx, fy = grid.cell_of(box[0], box[1])
+        if not (0 <= fx < grid.width and 0 <= fy < grid.height):
+            continue
+        ix, iy = int(math.floor(fx)), int(math.floor(fy))
+        radius = gaussian_radius_cells(box[3], box[4], cell, min_radius)
+        draw_gaussian(heatmap[label], ix, iy, radius)
+        centers.append((label, iy, ix))
+        offsets.append((fx - ix, fy - iy))
+        xy.append((box[0], box[1]))
+    return Targets(heatmap=heatmap, centers=np.asarray(centers, dtype=np.int64).reshape(-1, 3),
+                   offsets=np.asarray(offsets, dtype=np.float32).reshape(-1, 2),
+                   centers_xy=np.asarray(xy, dtype=np.float64).reshape(-1, 2))

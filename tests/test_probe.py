@@ -1,0 +1,207 @@
+"""The transfer probe: heatmap targets, center-distance AP, and a frozen encoder.
+
+Expected values are worked out by hand in the comments, not by calling the code under test.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import REPO
+from easydict import EasyDict
+
+from pcdet_bevmae.probe.metrics import average_precision, decode_peaks, evaluate
+from pcdet_bevmae.probe.targets import BevGrid, build_targets
+
+# 8 x 8 cells of 0.8 m starting at (0, 0): cell (row iy, column ix) covers x in [0.8 ix, 0.8 ix + 0.8).
+GRID = BevGrid(x_min=0.0, y_min=0.0, cell_x=0.8, cell_y=0.8, width=8, height=8)
+
+
+# ----------------------------------------------------------------------------- targets
+
+def test_heatmap_of_a_hand_placed_box():
+    # A box at x = 2.0, y = 3.0: fx = 2.0 / 0.8 = 2.5, fy = 3.75 -> column 2, row 3, offset (0.5, 0.75).
+    # Footprint 8 m x 4.5 m: sqrt(36) = 6 m, half of it 3 m = 3.75 cells -> radius 3, sigma = 7 / 6.
+    box = [[2.0, 3.0, 1.0, 8.0, 4.5, 2.0, 0.3]]
+    t = build_targets(GRID, box, [1], num_classes=3, min_radius=1)
+    heat = t.heatmap
+    assert heat.shape == (3, 8, 8)
+    assert heat[1, 3, 2] == pytest.approx(1.0)
+    assert heat[1].max() == pytest.approx(1.0) and np.argwhere(heat[1] == heat[1].max()).tolist() == [[3, 2]]
+    two_sigma_sq = 2 * (7 / 6) ** 2  # 49 / 18
+    assert heat[1, 3, 3] == pytest.approx(math.exp(-1 / two_sigma_sq))      # one column right
+    assert heat[1, 4, 3] == pytest.approx(math.exp(-2 / two_sigma_sq))      # diagonal
+    assert heat[1, 3, 5] == pytest.approx(math.exp(-9 / two_sigma_sq))      # three columns right: edge of window
+    assert heat[1, 0, 2] == pytest.approx(math.exp(-9 / two_sigma_sq))      # three rows down
+    assert heat[1, 3, 6] == 0.0                                              # four columns: outside the window
+    assert heat[1, 7, 2] == 0.0
+    assert heat[0].sum() == 0.0 and heat[2].sum() == 0.0                     # other classes untouched
+    assert t.centers.tolist() == [[1, 3, 2]]
+    np.testing.assert_allclose(t.offsets, [[0.5, 0.75]], atol=1e-6)
+    np.testing.assert_allclose(t.centers_xy, [[2.0, 3.0]])
+
+
+def test_small_boxes_get_the_minimum_radius_and_overlaps_keep_the_max():
+    # Pedestrian-sized boxes (0.8 x 0.8 m: sqrt = 0.8 m / 1.6 = 0.5 cells -> floor 0 -> min_radius 1, sigma 0.5).
+    # Centers at columns 2 and 4 of row 1: column 3 lies one cell from both, exp(-1 / (2 * 0.25)) = exp(-2).
+    boxes = [[2.0, 1.0, 0.9, 0.8, 0.8, 1.8, 0.0], [3.6, 1.0, 0.9, 0.8, 0.8, 1.8, 0.0],
+             [50.0, 1.0, 0.9, 0.8, 0.8, 1.8, 0.0],   # outside the grid: left out
+             [5.0, 5.0, 0.9, 0.8, 0.8, 1.8, 0.0]]    # label -1: no probed class
+    t = build_targets(GRID, boxes, [0, 0, 0, -1], num_classes=1, min_radius=1)
+    heat = t.heatmap[0]
+    assert heat[1, 2] == pytest.approx(1.0) and heat[1, 4] == pytest.approx(1.0)
+    assert heat[1, 3] == pytest.approx(math.exp(-2))
+    assert heat[1, 5] == pytest.approx(math.exp(-2)) and heat[1, 6] == 0.0   # radius 1
+    assert heat[2, 3] == pytest.approx(math.exp(-4))                         # diagonal of both
+    assert len(t.centers) == 2 and heat[6, 6] == 0.0
+
+
+# ----------------------------------------------------------------------------- AP
+
+def _frame(scores, xy):
+    return np.asarray(scores, dtype=np.float64), np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+
+
+TRUTHS = [np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[5.0, 5.0], [20.0, 20.0]])]
+
+
+def test_perfect_predictions_give_one():
+    preds = [_frame([0.9, 0.8], [[0.2, 0.1], [10.0, -0.3]]), _frame([0.7, 0.6], [[5.0, 5.0], [20.5, 20.0]])]
+    assert average_precision(preds, TRUTHS, 1.0) == pytest.approx(1.0)
+    assert average_precision(preds, TRUTHS, 2.0) == pytest.approx(1.0)
+
+
+def test_predictions_shifted_past_the_threshold_give_zero():
+    # Every prediction 1.5 m off its center: a miss at 1 m, a hit at 2 m.
+    preds = [_frame([0.9, 0.8], [[1.5, 0.0], [10.0, 1.5]]), _frame([0.7, 0.6], [[3.5, 5.0], [20.0, 18.5]])]
+    assert average_precision(preds, TRUTHS, 1.0) == 0.0
+    assert average_precision(preds, TRUTHS, 2.0) == pytest.approx(1.0)
+
+
+def test_half_right_sets_by_hand():
+    # 2 true centers, the top-scored prediction right, the other 5 m off: recall 1/2 at precision 1 -> AP 0.5.
+    truths = [np.array([[0.0, 0.0]]), np.array([[10.0, 0.0]])]
+    right_first = [_frame([0.9], [[0.3, 0.0]]), _frame([0.8], [[15.0, 0.0]])]
+    assert average_precision(right_first, truths, 1.0) == pytest.approx(0.5)
+    # The wrong one scored higher: the hit comes at rank 2, precision 1/2 -> AP 1/2 * 1/2 = 0.25.
+    wrong_first = [_frame([0.7], [[0.3, 0.0]]), _frame([0.8], [[15.0, 0.0]])]
+    assert average_precision(wrong_first, truths, 1.0) == pytest.approx(0.25)
+
+
+def test_ap_with_duplicates_and_interpolation_by_hand():
+    # 4 true centers in one frame; 5 predictions by score: hit, duplicate of the first center (a miss: that center is
+    # claimed and the next nearest is 9.8 m away), hit, hit, miss. The 4th center is never found.
+    # Precision at ranks 1..5: 1, 1/2, 2/3, 3/4, 3/5. At the hits (ranks 1, 3, 4) the monotone precision (best at
+    # that rank or beyond) is 1, max(2/3, 3/4, 3/5) = 3/4, 3/4. AP = (1 + 3/4 + 3/4) / 4 = 0.625
+    # (without the monotone step it would be (1 + 2/3 + 3/4) / 4 = 0.604).
+    truths = [np.array([[0.0, 0.0], [10.0, 0.0], [20.0, 0.0], [30.0, 0.0]])]
+    preds = [_frame([0.9, 0.8, 0.7, 0.6, 0.5], [[0.1, 0.0], [0.2, 0.0], [10.0, 0.5], [20.3, 0.0], [50.0, 0.0]])]
+    assert average_precision(preds, truths, 1.0) == pytest.approx(0.625)
+    assert math.isnan(average_precision(preds, [np.zeros((0, 2))], 1.0))  # no true centers: no AP
+
+
+def test_evaluate_means_over_classes_with_boxes():
+    # Class 0 perfect (AP 1 at both thresholds), class 1 off by 1.5 m (0 at 1 m, 1 at 2 m), class 2 no boxes.
+    preds = [[_frame([0.9], [[0.0, 0.0]]), _frame([0.9], [[6.5, 5.0]]), _frame([0.5], [[1.0, 1.0]])]]
+    truths = [[np.array([[0.0, 0.0]]), np.array([[5.0, 5.0]]), np.zeros((0, 2))]]
+    result = evaluate(preds, truths, ["a", "b", "c"])
+    assert result["mean"][1.0] == pytest.approx(0.5) and result["mean"][2.0] == pytest.approx(1.0)
+    assert result["probe_map"] == pytest.approx(0.75)
+    assert math.isnan(result["ap"]["c"][1.0]) and result["num_gt"] == {"a": 1, "b": 1, "c": 0}
+
+
+def test_decoded_peaks_land_on_targets():
+    # A target heatmap decoded with its own offsets gives back the box center, and local-max NMS keeps one peak.
+    t = build_targets(GRID, [[2.0, 3.0, 1.0, 8.0, 4.5, 2.0, 0.0]], [0], num_classes=1)
+    offset = np.zeros((2, 8, 8), dtype=np.float32)
+    offset[:, 3, 2] = t.offsets[0]
+    scores, xy = decode_peaks(t.heatmap, GRID, offset, top_k=5)[0]
+    assert len(scores) == 1 and scores[0] == pytest.approx(1.0)
+    np.testing.assert_allclose(xy[0], [2.0, 3.0], atol=1e-5)
+    # Without offsets the peak sits at its cell's center: (2.5 * 0.8, 3.5 * 0.8) = (2.0, 2.8).
+    np.testing.assert_allclose(decode_peaks(t.heatmap, GRID, None)[0][1][0], [2.0, 2.8], atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- the frozen encoder
+
+PROBE_RANGE = [-6.4, -6.4, -2.0, 6.4, 6.4, 4.0]  # 64 x 64 x 40 voxels of 0.2 m -> 8 x 8 BEV cells of 1.6 m
+
+
+@pytest.fixture(scope="module")
+def tiny_scenes(tmp_path_factory):
+    from pcdet_bevmae.demo.scene import write_waymo_processed
+
+    out = tmp_path_factory.mktemp("probe_scenes")
+    write_waymo_processed(out, num_sequences=2, frames_per_sequence=2, seed=3, num_beams=16, azimuth_steps=256,
+                          processed_tag="waymo_processed_data_v0_5_0", progress=False, max_range=12.0)
+    return out
+
+
+def _demo_cfg(data_path):
+    from pcdet_bevmae.config import cfg_from_yaml_file
+    from pcdet_bevmae.schema import validate_config
+
+    cfg = cfg_from_yaml_file(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
+    cfg.DATA_CONFIG.DATA_PATH = str(data_path)
+    cfg.DATA_CONFIG.POINT_CLOUD_RANGE = list(PROBE_RANGE)
+    return validate_config(cfg)
+
+
+def _opts(**kw):
+    base = dict(classes=None, train_frames=None, val_frames=None, val_data=None, min_radius=1, min_points=1,
+                cache_dir=None, epochs=2, lr=1e-3, batch_size=2, hidden=8, no_offset=False, top_k=10)
+    base.update(kw)
+    return EasyDict(base)
+
+
+def test_probe_keeps_the_encoder_frozen(tiny_scenes, tmp_path, one_thread):
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.probe import run
+
+    cfg = _demo_cfg(tiny_scenes)
+    setup = run.ProbeSetup(cfg, tiny_scenes, _opts())
+    assert "voxel_masked" not in setup.train.dataset[0]  # masking off
+    assert len(setup.train) == 2 and len(setup.val) == 2  # train split: sequence 0, val split: sequence 1
+
+    # A "pre-trained" encoder: random weights and non-trivial BatchNorm statistics, saved as a checkpoint.
+    source = run.build_probe_model(cfg, setup.train.dataset, seed=7)
+    for module in source.modules():
+        if isinstance(module, torch.nn.BatchNorm1d):
+            module.running_mean.uniform_(-0.1, 0.1)
+            module.running_var.uniform_(0.5, 1.5)
+    ckpt = tmp_path / "pretrained.pth"
+    save_checkpoint(checkpoint_state(source), ckpt)
+
+    model, key = setup.encoder(ckpt=str(ckpt))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    for k, v in source.state_dict().items():
+        if k.startswith(("vfe.", "backbone_3d.")):
+            assert torch.equal(before[k], v), f"{k} not loaded from the checkpoint"
+    train, val = setup.features(model, key)
+    results = [setup.probe(train, val, seed) for seed in (0, 1)]
+    after = model.state_dict()
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    assert changed == [], f"the probe changed encoder tensors: {changed[:5]}"
+    assert all(p.grad is None and not p.requires_grad for p in model.parameters())
+    assert all(0.0 <= r["probe_map"] <= 1.0 or math.isnan(r["probe_map"]) for r in results)
+
+    # Features are computed once per frame and are the frozen encoder's: recomputing gives the same maps.
+    again, _ = setup.features(model, key)
+    assert torch.equal(again, train) and train.shape[1:] == (256, 8, 8)
+
+
+def test_command_line_compare(tiny_scenes, tmp_path, capsys, one_thread):
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.probe import run
+    from pcdet_bevmae.probe.features import open_frames, probe_data_config
+
+    cfg = _demo_cfg(tiny_scenes)
+    frames, _ = open_frames(probe_data_config(cfg.DATA_CONFIG))
+    ckpt = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(run.build_probe_model(cfg, frames.dataset, seed=1)), ckpt)
+    run.main(["--cfg_file", str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml"), "--data", str(tiny_scenes),
+              "--compare", str(ckpt), "--epochs", "1", "--seeds", "2", "--hidden", "8", "--cache_dir",
+              str(tmp_path / "cache"), "--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1].startswith("probe_map=") and any(line.startswith("difference  mean") for line in out)
+    assert len(list((tmp_path / "cache").glob("*/*.npy"))) == 3 * 4  # 1 checkpoint + 2 random encoders, 4 frames
