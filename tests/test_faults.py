@@ -92,3 +92,11 @@ def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, scans):
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, scans):
+    script = [str(REPO / "tools" / "scripts" / "dist_train.sh"), "2"]
+    cmd = folder_cmd(tmp_path / "run", scans, prefix=script)
+    cmd[cmd.index("--batch_size") + 1] = "3"
+    log = run(cmd, expect_ok=False)
+    assert "--batch_size 3 is the total over 2 ranks and must be divisible by it" in log
