@@ -25,14 +25,13 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from step_overhead import Meter  # noqa: E402
+from step_overhead import Meter, voxelized_frames  # noqa: E402
 
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
 from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
-from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
 from pcdet_bevmae.schema import validate_config  # noqa: E402
 
 ABLATIONS = HERE.parent / "cfgs" / "waymo" / "ablations"
@@ -44,7 +43,6 @@ VARIANTS = {
     "voxel": ("voxel masking, sparse inverse-conv decoder", "masking_voxel.yaml", {}, "1.4x", "12.6 GB"),
     "bev_sparse": ("BEV masking, conv3x3 on its support", "masking_bev.yaml", {"SPARSE": True}, "-", "-"),
 }
-MASKING_STEPS = ("bev_mae_masking", "voxel_mae_masking")
 
 
 def parse_args():
@@ -64,23 +62,6 @@ def load_cfg(name, decoder_overrides):
     return validate_config(cfg)
 
 
-def voxelized(dataset, count):
-    """Frames processed up to (not including) the masking step, and that step, run later inside the timing."""
-    queue = dataset.data_processor.data_processor_queue
-    mask_step = queue[-1]
-    assert mask_step.keywords["config"].NAME in MASKING_STEPS, "the masking step must be the last processor step"
-    frames = []
-    for index in range(count):
-        data = dataset.get_sample(index % len(dataset))
-        data[RNG_KEY] = make_rng_key(0, 0, index)
-        data = dataset.data_augmentor.forward(data)
-        data = dataset.point_feature_encoder.forward(data)
-        for step in queue[:-1]:
-            data = step(data_dict=data)
-        frames.append(data)
-    return frames, mask_step
-
-
 class Variant:
     def __init__(self, key, points, batch_size, device):
         self.key = key
@@ -96,7 +77,7 @@ class Variant:
         torch.manual_seed(0)
         self.model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset).to(device).train()
         self.optimizer = build_optimizer(self.model, cfg.OPTIMIZATION)
-        frames, self.mask_step = voxelized(dataset, batch_size * 2)
+        frames, self.mask_step = voxelized_frames(dataset, batch_size * 2)
         self.frames = frames
         self.batches = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
         self.num_params = sum(p.numel() for p in self.model.parameters())

@@ -30,6 +30,7 @@ from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
+from pcdet_bevmae.schema import MASKING_STEPS  # noqa: E402
 
 
 def parse_args():
@@ -91,7 +92,7 @@ def voxelized_frames(dataset, count):
     """Samples processed up to (not including) the masking step, plus that step to run later."""
     queue = dataset.data_processor.data_processor_queue
     mask_step = queue[-1]
-    assert mask_step.keywords["config"].NAME == "bev_mae_masking"
+    assert mask_step.keywords["config"].NAME in MASKING_STEPS.values(), "the masking step must be the last step"
     frames = []
     for index in range(count):
         data = dataset.get_sample(index % len(dataset))
