@@ -8,7 +8,6 @@ are generated into a temporary folder first. Prints a table of median millisecon
 """
 import argparse
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
@@ -72,14 +72,7 @@ def time_frame(dataset, index):
 def main():
     args = parse_args()
     torch.set_num_threads(1)
-    tmp = None
-    points = args.points
-    if points is None:
-        from pcdet_bevmae.demo.scene import write_folder
-
-        tmp = tempfile.TemporaryDirectory()
-        write_folder(tmp.name, num_frames=args.frames, seed=0, fmt="npy", progress=False)
-        points = tmp.name
+    points = frames_dir(args.points, args.frames)
     dataset = build(args.cfg_file, points)
     frames = min(args.frames, len(dataset))
     time_frame(dataset, 0)  # warm-up: voxel generator construction, numba/numpy first calls
@@ -99,8 +92,6 @@ def main():
     total = sum(med.values())
     print(f"| {'total':<16} | {total:>19.1f} |")
     print(f"voxelize + mask + targets: {med['voxelize'] + med['mask + targets']:.1f} ms per frame")
-    if tmp is not None:
-        tmp.cleanup()
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ The last line is `voxel_time_ratio=.. voxel_mem_ratio=.. resblock_time_ratio=.. 
 import argparse
 import copy
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +26,7 @@ sys.path.insert(0, str(HERE))
 
 from step_overhead import Meter, voxelized_frames  # noqa: E402
 
+from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
@@ -113,14 +113,7 @@ def main():
         raise SystemExit(f"--variants: unknown {unknown}; known {sorted(VARIANTS)}")
     if "bev" not in keys:
         keys.insert(0, "bev")
-    tmp = None
-    points = args.points
-    if points is None:
-        from pcdet_bevmae.demo.scene import write_folder
-
-        tmp = tempfile.TemporaryDirectory()
-        write_folder(tmp.name, num_frames=args.batch_size * 2, seed=0, fmt="npy", progress=False)
-        points = tmp.name
+    points = frames_dir(args.points, args.batch_size * 2)
     variants = [Variant(k, points, args.batch_size, device) for k in keys]
     reference = variants[0]
     meter = Meter(device)
@@ -155,8 +148,6 @@ def main():
             ratios.append(f"{name}_time_ratio={med[key][0] / base_s:.3f}")
             ratios.append(f"{name}_mem_ratio={med[key][1] / max(base_m, 1):.3f}")
     print(" ".join(ratios))
-    if tmp is not None:
-        tmp.cleanup()
 
 
 if __name__ == "__main__":

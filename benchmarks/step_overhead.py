@@ -14,7 +14,6 @@ import argparse
 import copy
 import ctypes
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
@@ -112,14 +112,7 @@ def main():
     if args.set_cfgs:
         from pcdet_bevmae.config import cfg_from_list
         cfg_from_list(args.set_cfgs, cfg)
-    tmp = None
-    points = args.points
-    if points is None:
-        from pcdet_bevmae.demo.scene import write_folder
-
-        tmp = tempfile.TemporaryDirectory()
-        write_folder(tmp.name, num_frames=args.batch_size * 2, seed=0, fmt="npy", progress=False)
-        points = tmp.name
+    points = frames_dir(args.points, args.batch_size * 2)
     cfg.DATA_CONFIG.DATASET = "FolderDataset"
     cfg.DATA_CONFIG.DATA_PATH = points
     dataset = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
@@ -167,8 +160,6 @@ def main():
     mem_ratio = med["step"][1] / max(med["encoder"][1], 1)
     print(f"overhead_ratio={overhead:.3f} peak_mem_ratio={mem_ratio:.3f} step_s={med['step'][0]:.4f} "
           f"encoder_s={med['encoder'][0]:.4f}")
-    if tmp is not None:
-        tmp.cleanup()
 
 
 if __name__ == "__main__":

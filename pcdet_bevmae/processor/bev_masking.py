@@ -132,6 +132,14 @@ def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, vo
     }
 
 
+def require_voxels(data_dict, step_name):
+    """Masking steps read one voxelization of the sample: fail clearly when it is missing or doubled."""
+    if "voxel_coords" not in data_dict:
+        raise KeyError(f"{step_name} needs voxels: list it after transform_points_to_voxels in DATA_PROCESSOR")
+    if isinstance(data_dict["voxel_coords"], list):
+        raise ValueError(f"{step_name} does not support DOUBLE_FLIP voxelization; set DOUBLE_FLIP: False")
+
+
 def bev_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it never changes grid geometry."""
     if data_dict is None:
@@ -139,10 +147,7 @@ def bev_mae_masking(processor, data_dict=None, config=None):
         validate_masking_step(config)
         return partial(bev_mae_masking, processor, config=config)
 
-    if "voxel_coords" not in data_dict:
-        raise KeyError("bev_mae_masking needs voxels: list it after transform_points_to_voxels in DATA_PROCESSOR")
-    if isinstance(data_dict["voxel_coords"], list):
-        raise ValueError("bev_mae_masking does not support DOUBLE_FLIP voxelization; set DOUBLE_FLIP: False")
+    require_voxels(data_dict, "bev_mae_masking")
     data_dict.update(draw_bev_mask(
         data_dict["voxel_coords"], data_dict["voxel_num_points"], data_dict["points"],
         rng=sample_rng(data_dict, STREAM_MASK),

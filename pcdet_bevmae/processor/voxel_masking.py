@@ -20,7 +20,7 @@ from functools import partial
 
 import numpy as np
 
-from .bev_masking import num_cells_to_mask
+from .bev_masking import num_cells_to_mask, require_voxels
 from .sample_rng import STREAM_MASK, sample_rng
 
 COORD_TARGETS = ("normalized", "absolute")
@@ -85,10 +85,7 @@ def voxel_mae_masking(processor, data_dict=None, config=None):
         validate_voxel_masking_step(config)
         return partial(voxel_mae_masking, processor, config=config)
 
-    if "voxel_coords" not in data_dict:
-        raise KeyError("voxel_mae_masking needs voxels: list it after transform_points_to_voxels in DATA_PROCESSOR")
-    if isinstance(data_dict["voxel_coords"], list):
-        raise ValueError("voxel_mae_masking does not support DOUBLE_FLIP voxelization; set DOUBLE_FLIP: False")
+    require_voxels(data_dict, "voxel_mae_masking")
     out = draw_voxel_mask(
         data_dict["voxel_coords"], data_dict["points"],
         rng=sample_rng(data_dict, STREAM_MASK),
