@@ -26,6 +26,11 @@ MODEL (NAME: BEVMAE):
     LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 1.0   weights of the Chamfer and density terms; 0 switches a term off
                                   (its head is not built, its loss not computed); not both 0
 
+OPTIMIZATION (besides OpenPCDet's keys):
+    USE_AMP: False                mixed precision, as --use_amp
+    AMP_DTYPE: auto               auto (fp16 + GradScaler on CUDA, bf16 on CPU) | float16 (+ GradScaler) | bfloat16
+    LOSS_SCALE_FP16: 65536.0      initial GradScaler scale (fp16 only)
+
 The voxel-masking baseline (MODEL.NAME: VoxelMAE, method.md §5) replaces the masking step by
     NAME: voxel_mae_masking
     MASK_RATIO: 0.7               fraction of each sample's non-empty fine voxels that is masked (removed), in (0, 1)
@@ -54,6 +59,8 @@ VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
 VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
 VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "NUM_PRED_POINTS": 5}
 LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
+AMP_DEFAULTS = {"USE_AMP": False, "AMP_DTYPE": "auto", "LOSS_SCALE_FP16": 2.0 ** 16}
+AMP_DTYPE_NAMES = ("auto", "float16", "bfloat16")
 
 _PREFIX = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
 _VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
@@ -176,9 +183,22 @@ def _check_bev_decoder(decoder, num_bev_features):
             raise ConfigError(f"MODEL.DECODER.MLP_RATIO = {ratio!r}: a positive number (4.0)")
 
 
+def _check_amp(optim_cfg):
+    for key, default in AMP_DEFAULTS.items():
+        optim_cfg.setdefault(key, default)
+    if not isinstance(optim_cfg.USE_AMP, bool):
+        raise ConfigError(f"OPTIMIZATION.USE_AMP = {optim_cfg.USE_AMP!r}: True or False")
+    if optim_cfg.AMP_DTYPE not in AMP_DTYPE_NAMES:
+        raise ConfigError(f"OPTIMIZATION.AMP_DTYPE = {optim_cfg.AMP_DTYPE!r}: use one of {list(AMP_DTYPE_NAMES)}")
+    scale = optim_cfg.LOSS_SCALE_FP16
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or scale <= 0:
+        raise ConfigError(f"OPTIMIZATION.LOSS_SCALE_FP16 = {scale!r}: a positive number (65536.0)")
+
+
 def validate_config(cfg):
     """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
     data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
+    _check_amp(cfg.setdefault("OPTIMIZATION", {}))
     model_name = model_cfg.get("NAME", "BEVMAE")
     if model_name not in MASKING_STEPS:
         raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")

@@ -1,12 +1,39 @@
-"""The encoder's first layer stays fp32 under AMP while its state_dict stays stock."""
+"""Mixed precision under real CPU autocast: the same code `--use_amp` runs on CUDA.
+
+CPU fp16 autocast gives CUDA's dtypes exactly (spconv in fp16, the decoder's convs and heads in fp16, the
+losses in fp32); bf16 is the CPU default. Every variant trains a few steps; its autocast loss is compared with
+the fp32 loss of the same batch and weights.
+"""
+import copy
+import math
+
 import numpy as np
+import pytest
 import spconv.pytorch as spconv
 import torch
 from easydict import EasyDict
 
 import pcdet_bevmae  # noqa: F401
-from pcdet_bevmae.models.amp import keep_input_layer_fp32
+from conftest import make_tiny_cfg
+from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+from pcdet_bevmae.engine.optimization import build_optimizer
+from pcdet_bevmae.models.amp import amp_settings, keep_input_layer_fp32
 from pcdet_bevmae.models.encoders import VoxelResBackBone8x
+from pcdet_bevmae.models.losses import density_loss, masked_chamfer
+from test_ablations import tiny_voxel_cfg
+from test_losses import brute_chamfer
+from test_models import ListDataset, batch_of, build_model, random_scans
+
+# |autocast loss - fp32 loss| / fp32 loss on one batch, same weights. Measured on these tiny scans (5 variants,
+# 2 seeds): at most 1.3e-3 for fp16 and 6.0e-4 for bf16; the bound is 1 %.
+LOSS_RTOL = 0.01
+STEPS = 10         # at most; a variant stops after two optimizer steps
+VARIANTS = {
+    "conv3x3": {},
+    "conv3x3_sparse": {"SPARSE": True},
+    "resblock": {"TYPE": "resblock"},
+    "transformer": {"TYPE": "transformer"},
+}
 
 
 def test_input_layer_runs_in_fp32_on_half_features():
@@ -33,3 +60,120 @@ def test_input_layer_runs_in_fp32_on_half_features():
     assert out.dtype == torch.float32
     assert torch.allclose(out, reference, atol=0.05)  # bf16 rounding of the inputs only
     assert list(encoder.state_dict()) == keys
+
+
+def test_amp_settings_per_device():
+    assert amp_settings("cuda") == (torch.float16, True)
+    assert amp_settings("cpu") == (torch.bfloat16, False)
+    assert amp_settings("cpu", "float16") == (torch.float16, True)
+    assert amp_settings("cuda", "bfloat16") == (torch.bfloat16, False)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_losses_run_in_fp32_under_autocast(dtype):
+    """Low-precision predictions (what the heads return under autocast) against fp32 targets: the losses take
+    them as they are, compute in fp32 and match a float64 brute force of the same (rounded) inputs."""
+    gen = torch.Generator().manual_seed(0)
+    pred = torch.randn(6, 4, 3, generator=gen).to(dtype).requires_grad_()
+    gt_cell = torch.tensor([0, 0, 1, 2, 2, 2, 3, 4, 5, 5])
+    gt = torch.randn(len(gt_cell), 3, generator=gen)
+    with torch.autocast("cpu", dtype=dtype):
+        loss = masked_chamfer(pred, gt, gt_cell)
+        dens = density_loss(pred[:, 0, 0], gt[:6, 0])
+    assert loss.dtype == dens.dtype == torch.float32
+    want = brute_chamfer(pred.detach().double().numpy(), gt.double().numpy(), gt_cell.numpy())
+    assert math.isclose(loss.item(), want, rel_tol=1e-5)
+    loss.backward()
+    assert pred.grad.dtype == dtype and torch.isfinite(pred.grad.float()).all()
+
+
+def _variant_cfg(variant):
+    if variant == "voxel_mae":
+        return tiny_voxel_cfg()
+    cfg = make_tiny_cfg()
+    cfg.MODEL.DECODER.update(VARIANTS[variant])
+    return cfg
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16], ids=["fp16", "bf16"])
+@pytest.mark.parametrize("variant", [*VARIANTS, "voxel_mae"])
+def test_training_steps_under_cpu_autocast(variant, dtype, tmp_path, one_thread):
+    cfg = _variant_cfg(variant)
+    dataset = ListDataset(cfg, random_scans(4, seed=3))
+    model = build_model(cfg, dataset)
+    keep_input_layer_fp32(model.backbone_3d)
+    model.train()
+    batches = [batch_of(dataset, [0, 1]), batch_of(dataset, [2, 3])]
+
+    reference = copy.deepcopy(model)
+    fp32_loss = reference(dict(batches[0]))[0]["loss"].item()
+
+    optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    _, use_scaler = amp_settings("cpu", "float16" if dtype == torch.float16 else "bfloat16")
+    scaler = torch.amp.GradScaler("cpu", init_scale=2.0 ** 16) if use_scaler else None
+    losses, taken = [], 0
+    for step in range(STEPS):
+        optimizer.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=dtype):
+            ret, tb, _ = model(dict(batches[step % 2]))
+        loss = ret["loss"]
+        assert loss.dtype == torch.float32 and math.isfinite(loss.item())
+        losses.append(loss.item())
+        before = [p.detach().clone() for p in model.parameters()]
+        if scaler is not None:
+            scaler.scale(loss).backward()
+            scaler.unscale_(optimizer)
+        else:
+            loss.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        assert grads and all(g.dtype == torch.float32 for g in grads)
+        finite = all(torch.isfinite(g).all() for g in grads)
+        if scaler is None:
+            assert finite
+            optimizer.step()
+        else:
+            # fp16 gradients scaled by 2^16 may overflow at first: the scaler then skips the step and halves the
+            # scale, exactly as on CUDA.
+            scale = scaler.get_scale()
+            scaler.step(optimizer)
+            scaler.update()
+            if not finite:
+                assert scaler.get_scale() == scale / 2
+                assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
+                continue
+        taken += 1
+        if taken == 2:
+            break
+    assert taken == 2, f"{STEPS} steps, only {taken} with finite gradients"
+    assert abs(losses[0] - fp32_loss) <= LOSS_RTOL * fp32_loss, (losses[0], fp32_loss)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    moved = [n for (n, p), q in zip(model.named_parameters(), reference.parameters()) if not torch.equal(p, q)]
+    assert len(moved) > 0.9 * len(list(model.parameters()))
+
+    path = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(model, optimizer, 1, len(losses)), path)
+    state = torch.load(path, weights_only=True)
+    for key, value in model.state_dict().items():
+        assert torch.equal(state["model_state"][key], value)
+        if value.is_floating_point():
+            assert state["model_state"][key].dtype == torch.float32
+
+
+def test_sparse_decoder_equals_dense_under_autocast(one_thread):
+    """The support conv runs its GEMMs in the autocast dtype as nn.Conv2d does, its BatchNorm in fp32: under
+    fp16 autocast the SPARSE loss stays within fp16 rounding of the dense one."""
+    cfg = make_tiny_cfg()
+    dataset = ListDataset(cfg, random_scans(2, seed=4))
+    dense = build_model(cfg, dataset)
+    cfg_sparse = make_tiny_cfg()
+    cfg_sparse.MODEL.DECODER.SPARSE = True
+    sparse = build_model(cfg_sparse, dataset)
+    sparse.load_state_dict(dense.state_dict())
+    batch = batch_of(dataset, [0, 1])
+    out = {}
+    for name, model in (("dense", dense), ("sparse", sparse)):
+        keep_input_layer_fp32(model.backbone_3d)
+        model.train()
+        with torch.autocast("cpu", dtype=torch.float16):
+            out[name] = model(dict(batch))[0]["loss"].item()
+    assert math.isclose(out["dense"], out["sparse"], rel_tol=5e-3), out

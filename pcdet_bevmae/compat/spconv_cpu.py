@@ -11,6 +11,11 @@ Three problems of spconv's CPU build, each patched here, once, on import of the 
    wrong results: tensor arguments are made contiguous first.
 3. In eval mode a conv with a bias passes the bias to a fused kernel that only exists on CUDA
    ("cpu don't support act and bias"). On CPU tensors the bias is added after the conv, as in training.
+4. Under autocast spconv's autograd functions cast their inputs to fp16 and run outside autocast, but only for
+   CUDA. Under CPU autocast the `torch.mm` inside them returned the autocast dtype while the rest of the op
+   stayed fp32, and spconv has no bf16 kernels. On CPU tensors they now do what they do on CUDA: inputs cast
+   to fp16 under fp16 autocast (CUDA's dtypes exactly) and to fp32 under bf16 autocast, then run outside
+   autocast.
 """
 import functools
 import importlib
@@ -54,6 +59,27 @@ def _single_threaded_on_cpu(fn):
     return wrapper
 
 
+def _cpu_autocast_forward(forward):
+    @functools.wraps(forward)
+    def wrapper(ctx, *args, **kwargs):
+        if not torch.is_autocast_enabled("cpu") or not _on_cpu(args, kwargs):
+            return forward(ctx, *args, **kwargs)
+        dtype = torch.float16 if torch.get_autocast_dtype("cpu") == torch.float16 else torch.float32
+
+        def cast(value):
+            return value.to(dtype) if isinstance(value, torch.Tensor) and value.is_floating_point() else value
+        with torch.autocast("cpu", enabled=False):
+            return forward(ctx, *map(cast, args), **{k: cast(v) for k, v in kwargs.items()})
+    return wrapper
+
+
+def _patch_cpu_autocast(functional):
+    for value in vars(functional).values():
+        if isinstance(value, type) and issubclass(value, torch.autograd.Function) \
+                and value.__module__ == functional.__name__:
+            value.forward = staticmethod(_cpu_autocast_forward(value.forward))
+
+
 def _patch_stream():
     if torch.cuda.is_available():
         return
@@ -92,10 +118,11 @@ def apply():
     if _applied:
         return
     try:
-        from spconv.pytorch import conv, ops
+        from spconv.pytorch import conv, functional, ops
     except ImportError:
         return
     _patch_stream()
     _patch_threads(ops)
     _patch_eval_bias(conv)
+    _patch_cpu_autocast(functional)
     _applied = True

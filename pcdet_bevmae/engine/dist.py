@@ -62,3 +62,35 @@ def max_parameter_spread(model):
     dist.all_reduce(high, op=dist.ReduceOp.MAX)
     dist.all_reduce(low, op=dist.ReduceOp.MIN)
     return float((high - low).max())
+
+
+def flagged_ranks(flag, device):
+    """The ranks on which `flag` is true, the same list on every rank (one all-reduce when distributed).
+
+    Every decision that changes what the ranks do next (skip a step, stop the run) goes through this, so all
+    ranks take it together and the collectives that follow still pair up."""
+    if not is_distributed():
+        return [0] if flag else []
+    votes = torch.zeros(dist.get_world_size(), dtype=torch.float32, device=device)
+    votes[dist.get_rank()] = float(bool(flag))
+    dist.all_reduce(votes)
+    return [rank for rank, vote in enumerate(votes.tolist()) if vote > 0]
+
+
+def sum_over_ranks(values, device):
+    """Element-wise sum of a list of numbers over all ranks (the list itself without distribution)."""
+    if not is_distributed():
+        return list(values)
+    total = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
+    dist.all_reduce(total)
+    return total.tolist()
+
+
+def gather_objects(obj):
+    """[obj of rank 0, obj of rank 1, ...] on every rank ([obj] without distribution). For rare paths only
+    (an error message), as it pickles."""
+    if not is_distributed():
+        return [obj]
+    out = [None] * dist.get_world_size()
+    dist.all_gather_object(out, obj)
+    return out

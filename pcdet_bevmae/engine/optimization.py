@@ -167,5 +167,13 @@ def build_scheduler(optimizer, total_iters_each_epoch, total_epochs, last_epoch,
     return scheduler, warmup
 
 
+def scheduler_for_epoch(scheduler, warmup, epoch, optim_cfg):
+    """OpenPCDet's rule: the warm-up scheduler (if any) replaces the main one while epoch < WARMUP_EPOCH, after a
+    resume too (both are stateless, so the absolute iteration is all they need)."""
+    if warmup is not None and epoch < optim_cfg.WARMUP_EPOCH:
+        return warmup
+    return scheduler
+
+
 def current_lr(optimizer):
     return optimizer.param_groups[0]["lr"]

@@ -15,11 +15,11 @@ import torch
 from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
 from ..schema import validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
-from .dist import init_distributed, is_distributed, max_parameter_spread
-from ..models.amp import keep_input_layer_fp32
+from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
+from ..models.amp import amp_settings, keep_input_layer_fp32
 from .optimization import build_optimizer, build_scheduler
 from .sync_bn import convert_sync_batchnorm
-from .trainer import train_model
+from .trainer import TrainingError, train_model
 
 
 def build_parser():
@@ -27,7 +27,8 @@ def build_parser():
     parser.add_argument("--cfg_file", type=str, required=True, help="pre-training config (yaml)")
     parser.add_argument("--batch_size", type=int, default=None, help="total batch size over all ranks")
     parser.add_argument("--epochs", type=int, default=None)
-    parser.add_argument("--workers", type=int, default=4, help="DataLoader workers per rank")
+    parser.add_argument("--workers", type=int, default=min(4, os.cpu_count() or 1),
+                        help="DataLoader workers per rank (default: 4, at most the CPU count)")
     parser.add_argument("--extra_tag", type=str, default="default")
     parser.add_argument("--ckpt", type=str, default=None, help="resume from this checkpoint")
     parser.add_argument("--pretrained_model", type=str, default=None, help="initialise weights from a checkpoint")
@@ -41,7 +42,9 @@ def build_parser():
     parser.add_argument("--ckpt_save_interval", type=int, default=1)
     parser.add_argument("--local_rank", "--local-rank", dest="local_rank", type=int, default=None)
     parser.add_argument("--max_ckpt_save_num", type=int, default=30)
-    parser.add_argument("--use_amp", action="store_true", default=False)
+    parser.add_argument("--use_amp", action="store_true", default=False,
+                        help="mixed precision: fp16 autocast + GradScaler on CUDA, bf16 autocast on CPU "
+                             "(OPTIMIZATION.AMP_DTYPE float16 for fp16 there)")
     parser.add_argument("--output_dir", type=str, default=None, help="default: output/<group>/<cfg>/<extra_tag>")
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
@@ -157,10 +160,8 @@ def main(argv=None):
         shutil.copy(args.cfg_file, output_dir)
 
     device = torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
-    use_amp = args.use_amp or optim_cfg.get("USE_AMP", False)
-    if use_amp and device.type != "cuda":
-        logger.warning("AMP needs CUDA; training in fp32 on the CPU")
-        use_amp = False
+    use_amp = args.use_amp or optim_cfg.USE_AMP
+    amp_dtype, use_scaler = amp_settings(device.type, optim_cfg.AMP_DTYPE) if use_amp else (None, False)
 
     tb_log = None
     if rank == 0:
@@ -180,7 +181,9 @@ def main(argv=None):
     model.to(device)
     if use_amp:
         keep_input_layer_fp32(model.backbone_3d)
-        logger.info("AMP: fp16 autocast, the encoder's first layer (point features) in fp32")
+        logger.info(f"AMP on {device.type}: {str(amp_dtype).replace('torch.', '')} autocast"
+                    f"{' with a GradScaler' if use_scaler else ''}; the encoder's first layer (point features) "
+                    "and the losses in fp32")
     optimizer = build_optimizer(model, optim_cfg)
 
     if args.pretrained_model:
@@ -201,16 +204,23 @@ def main(argv=None):
     if world_size > 1:
         ids = [device.index] if device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    scheduler, _ = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
-                                last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
-    scaler = torch.amp.GradScaler("cuda", init_scale=optim_cfg.get("LOSS_SCALE_FP16", 2.0 ** 16)) if use_amp else None
+    scheduler, warmup = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
+                                        last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
+    scaler = torch.amp.GradScaler(device.type, init_scale=optim_cfg.LOSS_SCALE_FP16) if use_scaler else None
 
     logger.info(f"**********************Start training {group}/{tag}({args.extra_tag})**********************")
-    epoch_means, first_loss = train_model(
-        model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, epochs, start_iter, rank,
-        tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
-        max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
-        max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress)
+    try:
+        epoch_means, first_loss, stats = train_model(
+            model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, epochs, start_iter, rank,
+            tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
+            max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
+            max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress,
+            warmup=warmup, amp_dtype=amp_dtype)
+    except TrainingError as err:   # taken on every rank together; said once
+        logger.error(f"training stopped: {err}")
+        if is_distributed():
+            torch.distributed.destroy_process_group()
+        raise SystemExit(1)
     if rank == 0:
         if epoch_means:
             first, last = epoch_means[0], epoch_means[-1]
@@ -220,9 +230,13 @@ def main(argv=None):
         logger.info(f"**********************End training; checkpoint: {final}**********************")
         if tb_log is not None:
             tb_log.close()
+    if stats["skipped"]:
+        logger.info(f"iterations skipped for a non-finite loss: {stats['skipped']}")
     if is_distributed():
         spread = max_parameter_spread(model)
-        logger.info(f"largest parameter difference between the {world_size} ranks: {spread:.3g}")
+        steps = gather_objects(stats["steps"])
+        logger.info(f"largest parameter difference between the {world_size} ranks: {spread:.3g}; optimizer steps "
+                    f"per rank: {steps}")
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
     return epoch_means

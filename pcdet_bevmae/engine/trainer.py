@@ -1,5 +1,11 @@
-"""The pre-training loop: OpenPCDet's per-iteration order, checkpoints every interval, resumable."""
+"""The pre-training loop: OpenPCDet's per-iteration order, checkpoints every interval, resumable.
+
+Every decision that changes what a rank does next is taken by all ranks together (`dist.flagged_ranks`): a
+failed batch, a non-finite loss, too many bad scans. One rank skipping a step or stopping while the others
+enter the gradient all-reduce would pair the following collectives wrongly and hang the job.
+"""
 import math
+import os
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -8,18 +14,22 @@ import torch
 import tqdm
 
 from .checkpoint import checkpoint_state, prune_checkpoints, save_checkpoint
-from .optimization import current_lr
+from .dist import flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from .optimization import current_lr, scheduler_for_epoch
 
 MAX_NONFINITE_IN_A_ROW = 5
 _HOST_KEYS = {"frame_id", "metadata", "bad_samples", "batch_size"}
+# Test-only fault injection, off unless set: "RANK:ITER[,RANK:ITER...]" makes that rank's loss NaN at those
+# (0-based, whole-run) iterations.
+INJECT_NAN_ENV = "PCDET_BEVMAE_INJECT_NAN_LOSS"
 
 
 class TrainingError(RuntimeError):
     pass
 
 
-def load_data_to_device(batch_dict, device):
-    """ndarrays → tensors on `device`; floats as float32, integers and bools keep their type."""
+def load_data_to_device(batch_dict, device, float_dtype=torch.float32):
+    """ndarrays → tensors on `device`; floats as `float_dtype`, integers and bools keep their type."""
     out = {}
     for key, val in batch_dict.items():
         if key in _HOST_KEYS or not isinstance(val, np.ndarray) or val.dtype == object:
@@ -27,17 +37,31 @@ def load_data_to_device(batch_dict, device):
             continue
         tensor = torch.from_numpy(val)
         if tensor.is_floating_point():
-            tensor = tensor.float()
+            tensor = tensor.to(float_dtype)
         out[key] = tensor.to(device, non_blocking=True)
     return out
 
 
-class BadSampleMonitor:
-    """Counts replaced scans and dropped non-finite points per epoch; stops the run past a fraction of bad scans."""
+def _rank():
+    return torch.distributed.get_rank() if is_distributed() else 0
 
-    def __init__(self, max_fraction, logger):
+
+def injected_nan_iterations(rank):
+    spec = os.environ.get(INJECT_NAN_ENV, "").strip()
+    if not spec:
+        return set()
+    pairs = [item.split(":") for item in spec.split(",")]
+    return {int(it) for r, it in pairs if int(r) == rank}
+
+
+class BadSampleMonitor:
+    """Counts replaced scans and dropped non-finite points per epoch; stops the run past a fraction of bad scans
+    (counted over all ranks, so every rank stops together)."""
+
+    def __init__(self, max_fraction, logger, device="cpu"):
         self.max_fraction = max_fraction
         self.logger = logger
+        self.device = device
         self.reset()
 
     def reset(self):
@@ -54,21 +78,51 @@ class BadSampleMonitor:
             self.logger.warning(f"dropped {nonfinite} NaN / inf points in frames {batch.get('frame_id')}")
 
     def check(self, epoch):
-        if self.seen and len(self.bad) > self.max_fraction * self.seen:
-            raise TrainingError(f"epoch {epoch}: {len(self.bad)} of {self.seen} samples were bad (more than "
-                                f"{self.max_fraction:.0%}), e.g. {self.bad[:3]}; fix or remove these files, or "
+        seen, bad = sum_over_ranks([self.seen, len(self.bad)], self.device)
+        if seen and bad > self.max_fraction * seen:
+            examples = [m for messages in gather_objects(self.bad[:3]) for m in messages][:3]
+            raise TrainingError(f"epoch {epoch}: {int(bad)} of {int(seen)} samples were bad (more than "
+                                f"{self.max_fraction:.0%}), e.g. {examples}; fix or remove these files, or "
                                 "raise DATA_CONFIG.MAX_BAD_SAMPLE_FRACTION")
 
 
+def _next_batch(iterator, device):
+    """(batch, None), (None, error message) when the loader raised, or (None, None) at the end. The end is the
+    same on every rank (DistributedSampler gives each the same number of batches)."""
+    try:
+        return next(iterator), None
+    except StopIteration:
+        return None, None
+    except Exception as err:  # a worker's error, e.g. too many bad scans in a row
+        return None, f"{type(err).__name__}: {err}"
+
+
+def _stop_on_data_error(error, device, epoch, it):
+    failed = flagged_ranks(error is not None, device)
+    if failed:
+        messages = [m for m in gather_objects(error) if m]
+        raise TrainingError(f"epoch {epoch} iteration {it}: the data loader failed on rank(s) {failed}: "
+                            f"{messages[0]}")
+
+
 def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank,
-                    tb_log, logger, scaler, bad_monitor, show_bar=True):
+                    tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None):
+    """One epoch; `accumulated_iter` counts loader iterations (skipped steps included), so the schedule and
+    the resume point stay those of the epoch."""
     model.train()
-    use_amp = scaler is not None
-    autocast = torch.autocast("cuda", dtype=torch.float16) if use_amp else nullcontext()
-    losses, nonfinite_in_a_row = [], 0
+    device_type = torch.device(device).type
+    autocast = torch.autocast(device_type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
+    inject = injected_nan_iterations(_rank())
+    stats = stats if stats is not None else {"steps": 0, "skipped": [], "in_a_row": 0}
+    losses = []
     bar = tqdm.tqdm(total=len(loader), desc=f"epoch {epoch}", leave=True, dynamic_ncols=True,
                     disable=(rank != 0 or not show_bar))
-    for batch in loader:
+    iterator = iter(loader)
+    while True:
+        batch, error = _next_batch(iterator, device)
+        _stop_on_data_error(error, device, epoch, accumulated_iter)
+        if batch is None:
+            break
         bad_monitor.update(batch)
         scheduler.step(accumulated_iter, epoch)
         batch = load_data_to_device(batch, device)
@@ -76,27 +130,34 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
         with autocast:
             ret_dict, tb_dict, _ = model(batch)
             loss = ret_dict["loss"].mean()
-        if not torch.isfinite(loss):
-            nonfinite_in_a_row += 1
-            logger.warning(f"epoch {epoch} iter {accumulated_iter}: non-finite loss {loss.item()}, step skipped")
-            if nonfinite_in_a_row >= MAX_NONFINITE_IN_A_ROW:
-                raise TrainingError(f"{nonfinite_in_a_row} non-finite losses in a row; lower OPTIMIZATION.LR or "
-                                    "check the data for broken scans")
+        if accumulated_iter in inject:
+            loss = loss * float("nan")
+        bad_ranks = flagged_ranks(not bool(torch.isfinite(loss)), device)
+        if bad_ranks:
+            stats["skipped"].append(accumulated_iter)
+            logger.warning(f"epoch {epoch} iteration {accumulated_iter}: non-finite loss on rank(s) {bad_ranks}, "
+                           "step skipped on every rank")
+            accumulated_iter += 1
             bar.update()
+            stats["in_a_row"] += 1
+            if stats["in_a_row"] >= MAX_NONFINITE_IN_A_ROW:
+                raise TrainingError(f"{MAX_NONFINITE_IN_A_ROW} non-finite losses in a row; lower OPTIMIZATION.LR "
+                                    "or check the data for broken scans")
             continue
-        nonfinite_in_a_row = 0
-        if use_amp:
+        if scaler is not None:
             scaler.scale(loss).backward()
             scaler.unscale_(optimizer)
         else:
             loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), optim_cfg.GRAD_NORM_CLIP)
-        if use_amp:
-            scaler.step(optimizer)
+        if scaler is not None:
+            scaler.step(optimizer)    # skipped by the scaler when a gradient is inf / NaN: the same on every rank
             scaler.update()
         else:
             optimizer.step()
         getattr(model, "module", model).update_global_step()
+        stats["steps"] += 1
+        stats["in_a_row"] = 0
         accumulated_iter += 1
 
         loss_value = loss.item()
@@ -120,18 +181,23 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
 
 def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, total_epochs,
                 start_iter, rank, tb_log, ckpt_dir, logger, ckpt_save_interval=1, max_ckpt_save_num=30,
-                scaler=None, max_bad_fraction=0.1, show_bar=True):
-    """Returns the mean loss of each epoch trained in this call, and the loss of its first iteration."""
+                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None):
+    """Returns the mean loss of each epoch trained in this call, the loss of its first iteration, and
+    {"steps": optimizer steps taken, "skipped": iterations skipped for a non-finite loss}.
+
+    `warmup` (OpenPCDet's lr_warmup_scheduler) replaces `scheduler` while epoch < OPTIMIZATION.WARMUP_EPOCH."""
     accumulated_iter = start_iter
-    bad_monitor = BadSampleMonitor(max_bad_fraction, logger)
+    bad_monitor = BadSampleMonitor(max_bad_fraction, logger, device)
     epoch_means, first_loss = [], math.nan
+    stats = {"steps": 0, "skipped": [], "in_a_row": 0}
     ckpt_dir = Path(ckpt_dir)
     for epoch in range(start_epoch, total_epochs):
         sampler.set_epoch(epoch)
         bad_monitor.reset()
         accumulated_iter, losses = train_one_epoch(
-            model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank, tb_log,
-            logger, scaler, bad_monitor, show_bar=show_bar)
+            model, optimizer, loader, scheduler_for_epoch(scheduler, warmup, epoch, optim_cfg), optim_cfg, device,
+            accumulated_iter, epoch, rank, tb_log, logger, scaler, bad_monitor, show_bar=show_bar,
+            amp_dtype=amp_dtype, stats=stats)
         bad_monitor.check(epoch)
         if losses and math.isnan(first_loss):
             first_loss = losses[0]
@@ -147,4 +213,4 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
                 path = ckpt_dir / f"checkpoint_epoch_{trained}.pth"
                 save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter), path)
                 logger.info(f"saved {path}")
-    return epoch_means, first_loss
+    return epoch_means, first_loss, stats

@@ -1,11 +1,29 @@
-"""Mixed precision for the stock encoders.
+"""Mixed precision: what runs in which dtype under `--use_amp`.
 
-spconv's fp16 kernels want channel counts that are multiples of 8, and the encoders' first layer reads the raw
-point features (5 for Waymo and nuScenes, 3 for xyz-only). Under AMP that one layer runs in fp32, outside
-autocast; every later layer has 16 or more channels and runs in fp16. The layer's forward is wrapped on the
-instance, so the module tree and the state_dict keys stay those of the stock encoder.
+- CUDA: fp16 autocast with a GradScaler. CPU: bf16 autocast by default, or fp16 (CUDA's dtypes exactly) with
+  a GradScaler; `OPTIMIZATION.AMP_DTYPE` picks (see `amp_settings`).
+- spconv's fp16 kernels want channel counts that are multiples of 8, and the encoders' first layer reads the
+  raw point features (5 for Waymo and nuScenes, 3 for xyz-only). Under AMP that one layer runs in fp32,
+  outside autocast; every later layer has 16 or more channels and runs in the autocast dtype. The layer's
+  forward is wrapped on the instance, so the module tree and the state_dict keys stay those of the stock
+  encoder.
+- The loss terms run in fp32, outside autocast, whatever the autocast dtype (`float32_outside_autocast`).
 """
+import functools
+
 import torch
+
+_DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def amp_settings(device_type, amp_dtype="auto"):
+    """(autocast dtype, use a GradScaler) for `--use_amp` on this device: fp16 with a scaler on CUDA; on CPU
+    bf16 without one, unless fp16 is asked for. `amp_dtype`: auto, float16 or bfloat16."""
+    if amp_dtype == "auto":
+        dtype = torch.float16 if device_type == "cuda" else torch.bfloat16
+    else:
+        dtype = _DTYPES[amp_dtype]
+    return dtype, dtype == torch.float16
 
 
 def keep_input_layer_fp32(encoder):
@@ -21,3 +39,20 @@ def keep_input_layer_fp32(encoder):
     layer.forward = fp32_forward
     layer._bevmae_fp32 = True
     return encoder
+
+
+def _to_float32(value):
+    if isinstance(value, torch.Tensor) and value.is_floating_point() and value.dtype != torch.float64:
+        return value.float()
+    return value
+
+
+def float32_outside_autocast(fn):
+    """Runs `fn` with autocast off and its low-precision floating tensor arguments cast to fp32 (float64 ones
+    are left as they are)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        device = next((v.device.type for v in (*args, *kwargs.values()) if isinstance(v, torch.Tensor)), "cpu")
+        with torch.autocast(device_type=device, enabled=False):
+            return fn(*map(_to_float32, args), **{k: _to_float32(v) for k, v in kwargs.items()})
+    return wrapper

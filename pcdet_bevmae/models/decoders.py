@@ -211,7 +211,10 @@ def support_conv3x3(block, x_occ, occupied, shape, cells):
     reverse = table[occ_flat.unsqueeze(1) - delta]                 # [K, 9] the output reading o through tap k
     weight = conv.weight                                           # [Cout, Cin, 3, 3]
     weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
-    y = _SupportConvFn.apply(x_occ, index, reverse, weight_taps)   # [S, Cout]
+    # Under autocast the GEMMs run in the autocast dtype, as nn.Conv2d's would; BatchNorm then in fp32.
+    dtype = torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else weight.dtype
+    y = _SupportConvFn.apply(x_occ.to(dtype), index, reverse, weight_taps.to(dtype))   # [S, Cout]
+    y = y.to(torch.promote_types(weight.dtype, torch.float32))
 
     total = b * h * w
     if bn.training:
@@ -300,8 +303,9 @@ class BEVMAEDecoder(nn.Module):
             batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
         if self.density_head is not None:
             batch_dict["bevmae_pred_density"] = self.density_head(feats).squeeze(1)
-        # Keeps every decoder parameter in the graph when a batch has no masked cell.
-        batch_dict["bevmae_zero"] = decoded.sum() * 0.0
+        # Keeps every decoder parameter in the graph when a batch has no masked cell (summed in fp32 at least:
+        # an fp16 sum of the map overflows to inf, and inf * 0 is NaN).
+        batch_dict["bevmae_zero"] = decoded.sum(dtype=torch.promote_types(decoded.dtype, torch.float32)) * 0.0
         return batch_dict
 
 

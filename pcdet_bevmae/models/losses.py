@@ -2,6 +2,8 @@
 import torch
 import torch.nn.functional as F
 
+from .amp import float32_outside_autocast
+
 
 def _nearest_pairs(pred, gt, gt_cell):
     """Without gradients: for each target point the index of its nearest prediction in its cell [N], and for each
@@ -24,6 +26,7 @@ def _nearest_pairs(pred, gt, gt_cell):
     return nearest_pred, nearest_gt
 
 
+@float32_outside_autocast
 def masked_chamfer(pred, gt, gt_cell):
     """Mean over cells of the two-sided Chamfer distance (mean-min squared L2 each way).
 
@@ -33,7 +36,7 @@ def masked_chamfer(pred, gt, gt_cell):
 
     The nearest pairs are found without gradients, then the loss is evaluated on those pairs only: the same value
     and the same gradient as differentiating through the minima (away from exact ties), while autograd keeps
-    O(N + M * L) values instead of the O(N * L * 3) differences of every pair.
+    O(N + M * L) values instead of the O(N * L * 3) differences of every pair. Runs in fp32 under autocast.
     """
     num_cells, num_pred, _ = pred.shape
     gt_cell = gt_cell.long()
@@ -50,5 +53,6 @@ def masked_chamfer(pred, gt, gt_cell):
     return (gt_to_pred + pred_to_gt).mean()
 
 
+@float32_outside_autocast
 def density_loss(pred, target):
     return F.smooth_l1_loss(pred, target, beta=1.0, reduction="mean")
