@@ -183,9 +183,16 @@ def _check_bev_decoder(decoder, num_bev_features):
             raise ConfigError(f"MODEL.DECODER.MLP_RATIO = {ratio!r}: a positive number (4.0)")
 
 
-def _check_amp(optim_cfg):
+def fill_amp_defaults(cfg):
+    """The OPTIMIZATION keys BEV-MAE adds, with their defaults, so `--set` can override them in any config."""
+    optim_cfg = cfg.setdefault("OPTIMIZATION", {})
     for key, default in AMP_DEFAULTS.items():
         optim_cfg.setdefault(key, default)
+    return optim_cfg
+
+
+def _check_amp(cfg):
+    optim_cfg = fill_amp_defaults(cfg)
     if not isinstance(optim_cfg.USE_AMP, bool):
         raise ConfigError(f"OPTIMIZATION.USE_AMP = {optim_cfg.USE_AMP!r}: True or False")
     if optim_cfg.AMP_DTYPE not in AMP_DTYPE_NAMES:
@@ -198,7 +205,7 @@ def _check_amp(optim_cfg):
 def validate_config(cfg):
     """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
     data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
-    _check_amp(cfg.setdefault("OPTIMIZATION", {}))
+    _check_amp(cfg)
     model_name = model_cfg.get("NAME", "BEVMAE")
     if model_name not in MASKING_STEPS:
         raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")

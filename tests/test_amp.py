@@ -6,6 +6,7 @@ the fp32 loss of the same batch and weights.
 """
 import copy
 import math
+import re
 
 import numpy as np
 import pytest
@@ -177,3 +178,32 @@ def test_sparse_decoder_equals_dense_under_autocast(one_thread):
         with torch.autocast("cpu", dtype=torch.float16):
             out[name] = model(dict(batch))[0]["loss"].item()
     assert math.isclose(out["dense"], out["sparse"], rel_tol=5e-3), out
+
+
+@pytest.mark.parametrize("amp_dtype,expect", [("auto", "bfloat16 autocast;"), ("float16", "float16 autocast with a GradScaler")])
+def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path):
+    """`tools/train.py --use_amp` end to end on generated scans: CPU bf16 by default, fp16 + GradScaler on
+    request (CUDA's path)."""
+    from pcdet_bevmae.demo.scene import write_folder
+    from test_faults import folder_cmd, run
+
+    scans = tmp_path / "scans"
+    write_folder(scans, num_frames=4, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
+    out = tmp_path / "run"
+    log = run(folder_cmd(out, scans, "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
+    assert f"AMP on cpu: {expect}" in log
+    losses = re.search(r"epoch 1/1: mean loss ([0-9.]+) over (\d+) iterations", log)
+    assert losses and math.isfinite(float(losses.group(1))) and int(losses.group(2)) == 2
+    state = torch.load(out / "ckpt" / "checkpoint_epoch_1.pth", weights_only=True)
+    assert all(v.dtype in (torch.float32, torch.int64) for v in state["model_state"].values())
+
+
+@pytest.mark.parametrize("key,value", [("AMP_DTYPE", "half"), ("USE_AMP", "yes"), ("LOSS_SCALE_FP16", 0)])
+def test_amp_config_values_are_checked(key, value):
+    from pcdet_bevmae.config import ConfigError
+    from pcdet_bevmae.schema import validate_config
+
+    cfg = make_tiny_cfg()
+    cfg.OPTIMIZATION[key] = value
+    with pytest.raises(ConfigError, match=f"OPTIMIZATION.{key}"):
+        validate_config(cfg)

@@ -100,3 +100,18 @@ def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, scans):
     cmd[cmd.index("--batch_size") + 1] = "3"
     log = run(cmd, expect_ok=False)
     assert "--batch_size 3 is the total over 2 ranks and must be divisible by it" in log
+
+
+def test_a_loader_that_fails_stops_the_run_in_one_line(tmp_path, scans):
+    """Every scan unusable (all points NaN): the dataset gives up after its replacements; the run stops with one
+    error line naming the cause, no traceback, and no checkpoint."""
+    for path in scans.iterdir():
+        np.full(5 * 1000, np.nan, dtype=np.float32).tofile(path)
+    for workers in ("0", "1"):                                   # in this process, and in a worker
+        cmd = folder_cmd(tmp_path / "run", scans)
+        cmd[cmd.index("--workers") + 1] = workers
+        log = run(cmd, expect_ok=False)
+        assert re.search(r"training stopped: epoch 0 iteration 0: the data loader failed on rank\(s\) \[0\]: "
+                         r"RuntimeError: 21 bad samples in a row", log), log[-3000:]
+        assert "Traceback" not in log
+        assert not list((tmp_path / "run" / "ckpt").glob("*.pth"))

@@ -191,3 +191,60 @@ def test_optimizer_state_dict_is_weights_only_loadable():
     loaded = torch.load(buf, weights_only=True)
     assert loaded["param_groups"][0]["lr"] == current_lr(opt)
     assert type(loaded["param_groups"][0]["lr"]) is float
+
+
+class LrLog:
+    """Stands in for the TensorBoard writer: keeps the lr the loop logs after each step."""
+
+    def __init__(self):
+        self.lr = {}
+
+    def add_scalar(self, tag, value, step):
+        if tag == "meta_data/learning_rate":
+            self.lr[step - 1] = value     # logged after the step of iteration step - 1
+
+
+def _warmup_run(start_epoch, warmup_epochs, epochs=3):
+    """The real loop (train_model) over 4 one-scan batches per epoch of a tiny BEV-MAE, sgd with warm-up."""
+    import logging
+
+    from conftest import make_tiny_cfg
+    from pcdet_bevmae.datasets import EpochDistributedSampler
+    from pcdet_bevmae.datasets.dataset import collate_batch
+    from pcdet_bevmae.engine.trainer import train_model
+    from test_models import ListDataset, build_model, random_scans
+
+    cfg = make_tiny_cfg()
+    cfg.OPTIMIZATION = EasyDict(OPTIMIZER="sgd", LR=0.01, MOMENTUM=0.9, WEIGHT_DECAY=0.0, DECAY_STEP_LIST=[2],
+                                LR_DECAY=0.1, LR_CLIP=1e-7, LR_WARMUP=True, WARMUP_EPOCH=warmup_epochs,
+                                DIV_FACTOR=10, GRAD_NORM_CLIP=10)
+    dataset = ListDataset(cfg, random_scans(4, seed=2))
+    sampler = EpochDistributedSampler(dataset, num_replicas=1, rank=0, shuffle=True, seed=0)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=collate_batch)
+    model = build_model(cfg, dataset)
+    optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    scheduler, warmup = build_scheduler(optimizer, len(loader), epochs, start_epoch - 1, cfg.OPTIMIZATION)
+    log = LrLog()
+    train_model(model, optimizer, loader, sampler, scheduler, cfg.OPTIMIZATION, "cpu", start_epoch, epochs,
+                start_epoch * len(loader), 0, log, "unused", logging.getLogger("test"), ckpt_save_interval=100,
+                show_bar=False, warmup=warmup)
+    return log.lr
+
+
+def test_lr_warmup_replaces_the_schedule_in_the_first_epochs(one_thread):
+    """OpenPCDet: CosineWarmupLR(T_max = WARMUP_EPOCH * iters, eta_min = LR / DIV_FACTOR) while
+    epoch < WARMUP_EPOCH, then LambdaLR's step decay; numbers worked out by hand (4 iterations an epoch)."""
+    lr = _warmup_run(start_epoch=0, warmup_epochs=1)
+    eta_min = 0.01 / 10
+    for it in range(4):
+        assert lr[it] == pytest.approx(eta_min + (0.01 - eta_min) * (1 - math.cos(math.pi * it / 4)) / 2)
+    assert [round(lr[it], 7) for it in (0, 1, 2, 3)] == [0.001, 0.002318, 0.0055, 0.008682]
+    assert all(lr[it] == pytest.approx(0.01) for it in range(4, 8))     # epoch 1: the main schedule
+    assert all(lr[it] == pytest.approx(0.001) for it in range(8, 12))   # epoch 2 >= DECAY_STEP_LIST[0]
+
+
+def test_lr_warmup_continues_after_a_resume_inside_it(one_thread):
+    lr = _warmup_run(start_epoch=1, warmup_epochs=2)                    # resumed after epoch 0 of 2 warm-up
+    assert sorted(lr) == list(range(4, 12))
+    assert [round(lr[it], 7) for it in (4, 5, 6, 7)] == [0.0055, 0.0072221, 0.008682, 0.0096575]
+    assert all(lr[it] == pytest.approx(0.001) for it in range(8, 12))

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
-from ..schema import validate_config
+from ..schema import fill_amp_defaults, validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from ..models.amp import amp_settings, keep_input_layer_fp32
@@ -120,6 +120,8 @@ def main(argv=None):
     args, unknown = parser.parse_known_args(argv)
     try:
         cfg = cfg_from_yaml_file(args.cfg_file)
+        if cfg.MODEL.NAME in ("BEVMAE", "VoxelMAE"):
+            fill_amp_defaults(cfg)
         if args.set_cfgs:
             cfg_from_list(args.set_cfgs, cfg)
         if cfg.MODEL.NAME not in ("BEVMAE", "VoxelMAE"):
@@ -152,7 +154,8 @@ def main(argv=None):
     log_file = output_dir / f"train_{datetime.datetime.now():%Y%m%d-%H%M%S}.log" if rank == 0 else None
     logger = create_logger(log_file, rank)
     logger.info("**********************Start logging**********************")
-    logger.info(f"world size {world_size}, batch size per rank {batch_per_rank}, epochs {epochs}")
+    backend = f" ({torch.distributed.get_backend()})" if is_distributed() else ""
+    logger.info(f"world size {world_size}{backend}, batch size per rank {batch_per_rank}, epochs {epochs}")
     for key, val in vars(args).items():
         logger.info(f"{key:20s} {val}")
     log_config_to_file(cfg, logger=logger)
@@ -201,7 +204,7 @@ def main(argv=None):
         start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
         logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
 
-    if world_size > 1:
+    if is_distributed():   # as OpenPCDet: any launcher wraps the model, one process included
         ids = [device.index] if device.type == "cuda" else None
         model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
     scheduler, warmup = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
@@ -216,8 +219,9 @@ def main(argv=None):
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
             max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress,
             warmup=warmup, amp_dtype=amp_dtype)
-    except TrainingError as err:   # taken on every rank together; said once
-        logger.error(f"training stopped: {err}")
+    except TrainingError as err:   # raised on every rank together; said once
+        if rank == 0:
+            logger.error(f"training stopped: {err}")
         if is_distributed():
             torch.distributed.destroy_process_group()
         raise SystemExit(1)

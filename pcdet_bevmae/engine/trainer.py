@@ -86,15 +86,18 @@ class BadSampleMonitor:
                                 "raise DATA_CONFIG.MAX_BAD_SAMPLE_FRACTION")
 
 
-def _next_batch(iterator, device):
+def _next_batch(iterator):
     """(batch, None), (None, error message) when the loader raised, or (None, None) at the end. The end is the
     same on every rank (DistributedSampler gives each the same number of batches)."""
     try:
         return next(iterator), None
     except StopIteration:
         return None, None
-    except Exception as err:  # a worker's error, e.g. too many bad scans in a row
-        return None, f"{type(err).__name__}: {err}"
+    except Exception as err:  # e.g. too many bad scans in a row
+        message = f"{type(err).__name__}: {err}"
+        if "Original Traceback" in message:   # raised in a worker: its last line is the error itself
+            message = [line for line in message.splitlines() if line.strip()][-1]
+        return None, message
 
 
 def _stop_on_data_error(error, device, epoch, it):
@@ -119,7 +122,7 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
                     disable=(rank != 0 or not show_bar))
     iterator = iter(loader)
     while True:
-        batch, error = _next_batch(iterator, device)
+        batch, error = _next_batch(iterator)
         _stop_on_data_error(error, device, epoch, accumulated_iter)
         if batch is None:
             break
