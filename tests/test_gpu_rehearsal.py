@@ -21,4 +21,4 @@ def test_gpu_checks_pass_on_cpu(tmp_path):
     assert proc.returncode == 0, out[-3000:]
     for check in ("amp_loss", "amp_steps", "step_time", "sparse_vs_dense"):
         assert f"| {check} | ok |" in out
-    assert out.strip().endswith("gpu_checks=ok")
+    assert proc.stdout.strip().endswith("gpu_checks=ok")
