@@ -132,3 +132,11 @@ def test_two_rank_gloo_matches_one_process(tmp_path, waymo_root):
     token = [k for k in single if "bevmae_token" in k][0]
     assert (single[token] - init[token]).abs().max() > 0  # the token is trained in both
     assert (ddp[token] - init[token]).abs().max() > 0
+
+
+def test_default_workers_never_exceed_the_cpu_count(monkeypatch):
+    from pcdet_bevmae.engine import train_cli
+
+    for cpus, want in ((2, 2), (1, 1), (16, 4), (None, 1)):
+        monkeypatch.setattr(train_cli.os, "cpu_count", lambda cpus=cpus: cpus)
+        assert train_cli.build_parser().parse_args(["--cfg_file", "x.yaml"]).workers == want

@@ -196,7 +196,7 @@ def test_nuscenes_pretraining_configs(name):
     assert "_BASE_CONFIG_" not in base
     waymo = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
     assert dict(cfg.MODEL, BACKBONE_3D=None) == dict(waymo.MODEL, BACKBONE_3D=None)
-    assert cfg.OPTIMIZATION == waymo.OPTIMIZATION
+    assert cfg.OPTIMIZATION == validate_config(waymo).OPTIMIZATION
 
 
 # --------------------------------------------------------------------------------------------- check_transfer
