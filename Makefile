@@ -28,7 +28,13 @@ PROBE_FRAMES ?= 64
 PROBE_PRETRAIN_EPOCHS ?= 10
 PROBE_SEEDS ?= 3
 
-.PHONY: venv install demo test probe clean
+# OpenPCDet for the bridge's tests: an installed one (`python setup.py develop`) wins; otherwise this source
+# tree (Python sources only: tests/openpcdet_site stubs its compiled ops). In CI (CI=true) it must be there.
+OPENPCDET_SRC ?= ../shared/third_party/OpenPCDet
+# Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
+OPENPCDET_TEST_DEPS ?= scikit-image
+
+.PHONY: venv install demo test test-core test-openpcdet probe clean
 
 $(VENV)/.installed: setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -53,8 +59,29 @@ demo: $(VENV)/.installed
 	$(PY) tools/visualize.py --ckpt $(DEMO_OUT)/ckpt/checkpoint_epoch_$(DEMO_EPOCHS).pth --cfg_file $(DEMO_CFG) \
 		--frame $(DEMO_DATA)_frame/000000.npy --out $(DEMO_OUT)/bev.png
 
-test: $(VENV)/.installed-test
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
+$(VENV)/.installed-openpcdet: $(VENV)/.installed-test
+	$(PIP) install -q $(OPENPCDET_TEST_DEPS)
+	touch $@
+
+test: test-core test-openpcdet
+
+test-core: $(VENV)/.installed-test
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests --ignore-glob='tests/test_openpcdet_*.py'
+
+# The tests inside OpenPCDet (tests/test_openpcdet_*.py); a skipped test fails this step.
+test-openpcdet: $(VENV)/.installed-openpcdet
+	@if $(PY) -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('pcdet') is None)"; then \
+		echo "test-openpcdet: OpenPCDet as installed"; \
+	elif [ -f "$(OPENPCDET_SRC)/pcdet/__init__.py" ]; then \
+		echo "test-openpcdet: OpenPCDet from $(OPENPCDET_SRC)"; \
+	elif [ "$${CI:-}" = true ]; then \
+		echo "test-openpcdet: error: pcdet is not installed and there is no OpenPCDet tree at $(OPENPCDET_SRC) (set OPENPCDET_SRC)" >&2; \
+		exit 1; \
+	else \
+		echo "test-openpcdet: skipped: pcdet is not installed and there is no OpenPCDet tree at $(OPENPCDET_SRC) (set OPENPCDET_SRC)"; \
+		exit 0; \
+	fi; \
+	OPENPCDET_SRC="$(abspath $(OPENPCDET_SRC))" OMP_NUM_THREADS=1 $(PY) -m pytest -q --durations=10 tests/test_openpcdet_*.py
 
 # Does the pre-training help? Labelled demo scenes (pre-training ignores the labels), a short pre-training,
 # then the frozen encoder and a random-init one probed with the same center-heatmap head, frames and seeds.

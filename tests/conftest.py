@@ -1,12 +1,27 @@
-"""Shared fixtures: the shipped Waymo config shrunk to a tiny range, and a DataProcessor runner."""
+"""Shared fixtures: the shipped Waymo config shrunk to a tiny range, and a DataProcessor runner.
+
+With $OPENPCDET_SRC set (`make test-openpcdet`), OpenPCDet is made importable first, before `pcdet_bevmae` is
+imported and registers into it: see openpcdet_site/openpcdet_env.py.
+"""
 import copy
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from easydict import EasyDict
 
-from pcdet_bevmae.config import cfg_from_yaml_file
+sys.path.insert(0, str(Path(__file__).resolve().parent / "openpcdet_site"))
+import openpcdet_env  # noqa: E402
+
+OPENPCDET_ORIGIN = None
+if os.environ.get(openpcdet_env.ENV_SRC):
+    OPENPCDET_ORIGIN = openpcdet_env.activate(os.environ[openpcdet_env.ENV_SRC])
+    openpcdet_env.export_to_subprocesses(os.environ[openpcdet_env.ENV_SRC])
+    openpcdet_env.cuda_calls_fall_back_to_cpu()
+
+from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 # 64 x 64 x 40 fine voxels of 0.1 x 0.1 x 0.15 m -> 8 x 8 BEV cells of 0.8 m; sparse shape [41, 64, 64].
@@ -101,3 +116,25 @@ class DetectorDataset:
             num_point_features=len(data.POINT_FEATURE_ENCODING.used_feature_list))
         self.depth_downsample_factor = None
         self.training = False
+
+
+# ------------------------------------------------------------------------------------------ the OpenPCDet step
+
+
+def pytest_report_header(config):
+    if OPENPCDET_ORIGIN is not None:
+        return f"OpenPCDet: {OPENPCDET_ORIGIN}"
+    return None
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """In the OpenPCDet step a skipped test is a failure: these tests exist to run there."""
+    if OPENPCDET_ORIGIN is None:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    if skipped:
+        for report in skipped:
+            reporter.write_line(f"SKIPPED in the OpenPCDet step (counts as a failure): {report.nodeid} "
+                                f"{report.longrepr[-1] if isinstance(report.longrepr, tuple) else ''}", red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
