@@ -3,8 +3,9 @@ config loader / build_dataloader / build_network / build_optimizer / train_model
 nuScenes infos, loading pre-trained weights into each stock target of issue 4's table, and the hand-off of
 detector configs to OpenPCDet's training.
 
-OpenPCDet's CUDA ops must import (a CUDA build, or stubs loaded before pcdet, e.g. from a sitecustomize on
-PYTHONPATH so that spawn-started workers get them too); stock CenterHead calls `.cuda()` in its constructor.
+Run by `make test-openpcdet`: `pcdet` is an installed OpenPCDet or the source tree in $OPENPCDET_SRC, whose
+compiled ops are then stubbed, in spawn-started workers too (tests/openpcdet_site/); without CUDA, `.cuda()`
+returns its object unchanged (stock CenterHead calls it in its constructor).
 """
 import copy
 import logging
@@ -195,6 +196,7 @@ def test_pretraining_through_openpcdet_train_model(waymo_unlabelled, tmp_path):
     dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=2,
                                           logger=logger, training=True)
     loader.multiprocessing_context = "spawn"  # as under OpenPCDet's init_dist_pytorch
+    assert loader.num_workers == 2 and loader.multiprocessing_context.get_start_method() == "spawn"
     assert len(dataset) == 4 and dataset._bevmae_label_free
     model = build_network(model_cfg=cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
     assert isinstance(model, openpcdet.OpenPCDetBEVMAE)
@@ -275,8 +277,9 @@ def test_nuscenes_pretraining_batch(tmp_path, labelled):
         cfg.DATA_CONFIG.DATA_AUGMENTOR.DISABLE_AUG_LIST = ["placeholder"]
         cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST.insert(0, EasyDict(NAME="gt_sampling"))
     logger, lines = logger_with_lines(f"nus{labelled}")
-    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=0,
+    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=2,
                                           logger=logger, training=True)
+    loader.multiprocessing_context = "spawn"  # as under OpenPCDet's init_dist_pytorch
     assert len(dataset) == 2
     batch = next(iter(loader))
     assert batch["points"].shape[1] == 1 + 5 and batch["voxels"].shape[1:] == (10, 5)
@@ -309,13 +312,17 @@ def test_loading_into_stock_target(target, target_ckpts):
     ckpt, source = target_ckpts[pre]
 
     model = stock_detector(target)
+    initial = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("backbone_3d.")}
     logger, lines = logger_with_lines("stock")
     model.load_params_from_file(filename=str(ckpt), logger=logger, to_cpu=True)  # OpenPCDet's own loader
     done = [line for line in lines if line.startswith("==> Done")]
     print(f"{target} <- {pre}\n  OpenPCDet load_params_from_file: {done[0]}")
     assert done == [f"==> Done (loaded {stock_done})"]
     backbone = {k: v for k, v in model.state_dict().items() if k.startswith("backbone_3d.")}
+    assert backbone.keys() == initial.keys() and len(backbone) in (72, 126, 142)
     assert all(torch.equal(v, source[k]) for k, v in backbone.items())
+    # every float encoder tensor was updated: none still holds the detector's own initial value
+    assert all(not torch.equal(v, initial[k]) for k, v in backbone.items() if v.is_floating_point())
 
     model = stock_detector(target)
     logger, lines = logger_with_lines("ours")
