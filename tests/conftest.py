@@ -121,6 +121,21 @@ class DetectorDataset:
 # ------------------------------------------------------------------------------------------ the OpenPCDet step
 
 
+@pytest.fixture(autouse=True)
+def _openpcdet_global_cfg():
+    """OpenPCDet's scripts merge every config they read into its one global `pcdet.config.cfg`: each test
+    starts from the cfg the one before it found."""
+    if OPENPCDET_ORIGIN is None:
+        yield
+        return
+    import pcdet.config
+
+    saved = copy.deepcopy(dict(pcdet.config.cfg))
+    yield
+    pcdet.config.cfg.clear()
+    pcdet.config.cfg.update(saved)
+
+
 def pytest_report_header(config):
     if OPENPCDET_ORIGIN is not None:
         return f"OpenPCDet: {OPENPCDET_ORIGIN}"

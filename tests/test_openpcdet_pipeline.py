@@ -164,15 +164,11 @@ def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tm
         raise _TrainingDone
 
     monkeypatch.setattr(opc_train_utils, "train_model", train_model)
-    saved_cfg = copy.deepcopy(dict(pcdet.config.cfg))  # OpenPCDet's train.py fills its global cfg
-    pcdet.config.cfg.ROOT_DIR = tmp_path  # output/ goes under ROOT_DIR (the read-only tree otherwise)
-    try:
-        with pytest.raises(_TrainingDone):
-            train_cli.main(["--cfg_file", str(cfg_file), "--batch_size", "2", "--epochs", "1", "--workers", "0",
-                            "--extra_tag", "handoff", "--wo_gpu_stat", "--logger_iter_interval", "1"])
-    finally:
-        pcdet.config.cfg.clear()
-        pcdet.config.cfg.update(saved_cfg)
+    # output/ goes under ROOT_DIR (the read-only tree otherwise); conftest restores OpenPCDet's global cfg
+    pcdet.config.cfg.ROOT_DIR = tmp_path
+    with pytest.raises(_TrainingDone):
+        train_cli.main(["--cfg_file", str(cfg_file), "--batch_size", "2", "--epochs", "1", "--workers", "0",
+                        "--extra_tag", "handoff", "--wo_gpu_stat", "--logger_iter_interval", "1"])
 
     model = seen["model"]
     assert type(model).__name__ == "CenterPoint"
