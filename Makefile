@@ -81,7 +81,7 @@ test-openpcdet: $(VENV)/.installed-openpcdet
 		echo "test-openpcdet: skipped: pcdet is not installed and there is no OpenPCDet tree at $(OPENPCDET_SRC) (set OPENPCDET_SRC)"; \
 		exit 0; \
 	fi; \
-	OPENPCDET_SRC="$(abspath $(OPENPCDET_SRC))" OMP_NUM_THREADS=1 $(PY) -m pytest -q --durations=10 tests/test_openpcdet_*.py
+	OPENPCDET_SRC="$(abspath $(OPENPCDET_SRC))" OMP_NUM_THREADS=1 $(PY) -m pytest -q -rpx --durations=10 tests/test_openpcdet_*.py
 
 # Does the pre-training help? Labelled demo scenes (pre-training ignores the labels), a short pre-training,
 # then the frozen encoder and a random-init one probed with the same center-heatmap head, frames and seeds.

@@ -135,11 +135,9 @@ class _TrainingDone(Exception):
     """Raised after OpenPCDet's train_model returns: its train.py would evaluate next (CUDA NMS, Waymo metrics)."""
 
 
-def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tmp_path, monkeypatch):
-    """tools/train.py with a stock detector config naming MODEL.PRETRAINED_MODEL runs OpenPCDet's own
-    tools/train.py: the encoder starts from the checkpoint (all 142 weights), three iterations train it, and
-    OpenPCDet writes its checkpoint."""
-    ckpt, source = pretrained_ckpt("cfgs/waymo/bevmae_pretrain.yaml", tmp_path / "bevmae.pth", seed=3)
+def tiny_centerpoint_cfg(tmp_path, waymo_labelled, pretrained):
+    """OpenPCDet's waymo_models/centerpoint.yaml on the test's frames (+-25.6 m, no gt database), naming
+    MODEL.PRETRAINED_MODEL."""
     raw = yaml.safe_load((OPC_TOOLS / "cfgs/waymo_models/centerpoint.yaml").read_text())
     raw["DATA_CONFIG"] = {
         "_BASE_CONFIG_": str(OPC_TOOLS / "cfgs/dataset_configs/waymo_dataset.yaml"),
@@ -148,9 +146,22 @@ def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tm
         "SAMPLED_INTERVAL": {"train": 1, "test": 1},
         "DATA_AUGMENTOR": {"DISABLE_AUG_LIST": ["placeholder", "gt_sampling"]},  # no database files here
     }
-    raw["MODEL"]["PRETRAINED_MODEL"] = str(ckpt)
+    raw["MODEL"]["PRETRAINED_MODEL"] = str(pretrained)
     cfg_file = tmp_path / "centerpoint_tiny.yaml"
     cfg_file.write_text(yaml.safe_dump(raw))
+    return cfg_file
+
+
+TRAIN_ARGS = ["--batch_size", "2", "--epochs", "1", "--workers", "0", "--extra_tag", "handoff", "--wo_gpu_stat",
+              "--logger_iter_interval", "1"]
+
+
+def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tmp_path, monkeypatch):
+    """tools/train.py with a stock detector config naming MODEL.PRETRAINED_MODEL runs OpenPCDet's own
+    tools/train.py: the encoder starts from the checkpoint (all 142 weights), three iterations train it, and
+    OpenPCDet writes its checkpoint."""
+    ckpt, source = pretrained_ckpt("cfgs/waymo/bevmae_pretrain.yaml", tmp_path / "bevmae.pth", seed=3)
+    cfg_file = tiny_centerpoint_cfg(tmp_path, waymo_labelled, ckpt)
 
     seen = {}
     real_train_model = opc_train_utils.train_model
@@ -167,8 +178,7 @@ def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tm
     # output/ goes under ROOT_DIR (the read-only tree otherwise); conftest restores OpenPCDet's global cfg
     pcdet.config.cfg.ROOT_DIR = tmp_path
     with pytest.raises(_TrainingDone):
-        train_cli.main(["--cfg_file", str(cfg_file), "--batch_size", "2", "--epochs", "1", "--workers", "0",
-                        "--extra_tag", "handoff", "--wo_gpu_stat", "--logger_iter_interval", "1"])
+        train_cli.main(["--cfg_file", str(cfg_file)] + TRAIN_ARGS)
 
     model = seen["model"]
     assert type(model).__name__ == "CenterPoint"
@@ -188,6 +198,23 @@ def test_finetune_through_tools_train_into_openpcdet_train_py(waymo_labelled, tm
     log = logs[0].read_text()
     print("\n".join(line for line in log.splitlines() if "loaded" in line or "backbone_3d:" in line))
     assert "backbone_3d: 142/142" in log and "==> Done (loaded 143/279)" in log
+
+
+def test_finetune_with_a_mismatched_encoder_stops_before_training(waymo_labelled, tmp_path, monkeypatch):
+    """The same hand-off with a checkpoint whose encoder lacks the biases CenterPoint's has (the TransFusion-L
+    pre-training): a one-line error naming the weights, and OpenPCDet's training never starts."""
+    ckpt, _ = pretrained_ckpt("cfgs/nuscenes/bevmae_transfusion_lidar.yaml", tmp_path / "nobias.pth")
+    cfg_file = tiny_centerpoint_cfg(tmp_path, waymo_labelled, ckpt)
+    started = []
+    monkeypatch.setattr(opc_train_utils, "train_model", lambda *a, **k: started.append(1))
+    pcdet.config.cfg.ROOT_DIR = tmp_path
+    with pytest.raises(SystemExit) as stop:
+        train_cli.main(["--cfg_file", str(cfg_file)] + TRAIN_ARGS)
+    message = str(stop.value)
+    print(message.splitlines()[0])
+    assert message.startswith(f"{cfg_file}: ") and "16 weights not updated" in message
+    assert "backbone_3d.conv1.0.conv1.bias: expected shape (16,), found absent" in message
+    assert not started
 
 
 # --------------------------------------------------------------------------------------------- stock configs
