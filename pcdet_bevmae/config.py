@@ -6,7 +6,8 @@
   working directory. So `cfgs/dataset_configs/x.yaml` in `cfgs/waymo/y.yaml` finds the repo's own file from
   the repo root and from `tools/` alike (and OpenPCDet's stock configs find theirs under OpenPCDet/tools),
   while OpenPCDet's own `cfg_from_yaml_file`, started from the repo root, loads the same files.
-- `--set A.B.C VALUE ...` overrides existing keys with literal values.
+- `--set A.B.C VALUE ...` overrides existing keys with literal values (and sets the optional keys listed in
+  schema.OPTIONAL_KEYS, e.g. DATA_CONFIG.COLUMNS, which configs need not write).
 """
 import ast
 from pathlib import Path
@@ -95,7 +96,12 @@ def cfg_from_list(cfg_list, config):
             node = node[part]
         leaf = parts[-1]
         if leaf not in node:
-            raise ConfigError(f"--set {key}: no such key (--set only overrides keys the config already has)")
+            from .schema import OPTIONAL_KEYS  # schema imports this module
+
+            if key not in OPTIONAL_KEYS:
+                raise ConfigError(f"--set {key}: no such key (--set only overrides keys the config already has, "
+                                  f"and {sorted(OPTIONAL_KEYS)})")
+            node[leaf] = OPTIONAL_KEYS[key]
         node[leaf] = _coerce(key, _parse_literal(raw), node[leaf])
     return config
 

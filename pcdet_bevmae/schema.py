@@ -8,6 +8,17 @@ Masking step (an entry of DATA_CONFIG.DATA_PROCESSOR, after transform_points_to_
     COORD_TARGET: normalized      normalized (offsets / cell size) | absolute (metres)
     DENSITY_TARGET: occupied_volume   occupied_volume | official | num_points
 
+Point columns (DATA_CONFIG):
+    COLUMNS: None                 FolderDataset only: the names of each file's columns, in order, e.g. x,y,z,intensity
+                                  (a list, or one comma-separated string: `--set DATA_CONFIG.COLUMNS x,y,z,intensity`
+                                  works with every config although none writes the key). It must hold x, y, z. It
+                                  becomes POINT_FEATURE_ENCODING.src_feature_list, and used_feature_list keeps the
+                                  config's features that are among the columns, in the config's order (so a 4-column
+                                  folder with a 5-feature config trains a 4-channel encoder; see
+                                  tools/check_transfer.py). In a CombinedDataset source it names that source's
+                                  columns, which must hold every shared feature.
+    SUFFIXES: ['.bin', '.npy']    FolderDataset: the file endings read (searched recursively)
+
 MODEL (NAME: BEVMAE):
     VFE.NAME: PointTokenVFE       MeanVFE features; masked voxels get the learnable token
     VFE.POINT_TOKEN: True         False drops masked voxels from the encoder input instead
@@ -54,6 +65,11 @@ VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
 VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
 VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "NUM_PRED_POINTS": 5}
 LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
+
+FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
+COLUMNS_DATASETS = ("FolderDataset",)
+# Keys that `--set` may give although the config does not write them (the value replaces the default).
+OPTIONAL_KEYS = {"DATA_CONFIG.COLUMNS": FOLDER_DEFAULTS["COLUMNS"]}
 
 _PREFIX = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
 _VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
@@ -176,9 +192,78 @@ def _check_bev_decoder(decoder, num_bev_features):
             raise ConfigError(f"MODEL.DECODER.MLP_RATIO = {ratio!r}: a positive number (4.0)")
 
 
+def parse_columns(value, where="DATA_CONFIG.COLUMNS"):
+    """COLUMNS as a list of names: from a list, or from 'x,y,z,intensity' (brackets and quotes allowed)."""
+    if isinstance(value, str):
+        names = [n.strip().strip("'\"") for n in value.strip().strip("[]").split(",")]
+        names = [n for n in names if n]
+    elif isinstance(value, (list, tuple)) and all(isinstance(n, str) for n in value):
+        names = [n.strip() for n in value]
+    else:
+        raise ConfigError(f"{where} = {value!r}: the names of the files' columns, e.g. x,y,z,intensity")
+    if not names:
+        raise ConfigError(f"{where} = {value!r}: name the files' columns, e.g. x,y,z,intensity")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"{where} = {names}: {twice} named twice; give each column its own name")
+    lacking = [n for n in ("x", "y", "z") if n not in names]
+    if lacking:
+        raise ConfigError(f"{where} = {names}: no {lacking} column; the encoder needs x, y, z (name the columns "
+                          "as they are in the files, e.g. x,y,z,intensity)")
+    return names
+
+
+def apply_columns(data_cfg, where="DATA_CONFIG"):
+    """Resolve COLUMNS into POINT_FEATURE_ENCODING (in place; applying it twice changes nothing).
+
+    Returns the used features the columns lack (dropped from used_feature_list)."""
+    columns = data_cfg.get("COLUMNS", FOLDER_DEFAULTS["COLUMNS"])
+    if columns is None:
+        return []
+    dataset = data_cfg.get("DATASET")
+    if dataset not in COLUMNS_DATASETS:
+        raise ConfigError(f"{where}.COLUMNS is for folders of scans (DATASET FolderDataset); {dataset} files have "
+                          f"fixed columns: remove COLUMNS, or add --set {where}.DATASET FolderDataset")
+    names = parse_columns(columns, f"{where}.COLUMNS")
+    encoding = data_cfg.POINT_FEATURE_ENCODING
+    used = list(encoding.get("used_feature_list", names))
+    dropped = [f for f in used if f not in names]
+    encoding.src_feature_list = names
+    encoding.used_feature_list = [f for f in used if f in names]
+    data_cfg.COLUMNS = names
+    return dropped
+
+
+def check_point_features(data_cfg, where="DATA_CONFIG"):
+    """COLUMNS applied, then used_feature_list against src_feature_list, as ConfigErrors naming the fix."""
+    apply_columns(data_cfg, where)
+    encoding = data_cfg.get("POINT_FEATURE_ENCODING")
+    if not encoding or "used_feature_list" not in encoding:
+        raise ConfigError(f"{where}.POINT_FEATURE_ENCODING.used_feature_list is missing: list the point features "
+                          "the encoder reads, e.g. ['x', 'y', 'z', 'intensity']")
+    used = list(encoding.used_feature_list)
+    if used[:3] != ["x", "y", "z"]:
+        raise ConfigError(f"{where}.POINT_FEATURE_ENCODING.used_feature_list {used}: must start with x, y, z")
+    if data_cfg.get("DATASET") == "CombinedDataset":
+        return used  # each source names its own columns
+    folder = data_cfg.get("DATASET") in COLUMNS_DATASETS
+    fix = (f"name the files' columns with --set {where}.COLUMNS x,y,z,intensity (as many names as the files have "
+           "columns; the config's features the files lack are dropped)") if folder else \
+        "list the dataset's columns in src_feature_list"
+    if "src_feature_list" not in encoding:
+        raise ConfigError(f"{where}.POINT_FEATURE_ENCODING.src_feature_list is missing: {fix}")
+    src = list(encoding.src_feature_list)
+    missing = [f for f in used if f not in src]
+    if missing:
+        raise ConfigError(f"{where}.POINT_FEATURE_ENCODING: used features {missing} are not among the columns "
+                          f"{src}; {fix}")
+    return used
+
+
 def validate_config(cfg):
     """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
     data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
+    check_point_features(data_cfg)
     model_name = model_cfg.get("NAME", "BEVMAE")
     if model_name not in MASKING_STEPS:
         raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")

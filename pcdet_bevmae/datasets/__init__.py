@@ -6,6 +6,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
+from ..config import ConfigError
 from .dataset import BadSampleError, PretrainDataset, collate_batch
 from .combined import CombinedDataset
 from .folder import FolderDataset
@@ -43,7 +44,7 @@ def _worker_init(worker_id, seed):
 def build_dataset(dataset_cfg, class_names, training=True, logger=None, root_dir=None):
     name = dataset_cfg.DATASET
     if name not in __all__:
-        raise KeyError(f"DATA_CONFIG.DATASET = {name!r}: pcdet_bevmae reads {sorted(__all__)}")
+        raise ConfigError(f"DATA_CONFIG.DATASET = {name!r}: pcdet_bevmae reads {sorted(__all__)}")
     root = resolve_data_path(dataset_cfg.DATA_PATH, root_dir)
     return __all__[name](dataset_cfg=dataset_cfg, class_names=class_names, training=training, root_path=root,
                          logger=logger)

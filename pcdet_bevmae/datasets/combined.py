@@ -13,6 +13,7 @@ and augmentation.
             - _BASE_CONFIG_: cfgs/dataset_configs/nuscenes_dataset.yaml
               WEIGHT: 2.0
               SHIFT_COOR: [0.0, 0.0, 1.8]     # optional, added to xyz right after reading
+            - {DATASET: FolderDataset, DATA_PATH: /fleet/scans, COLUMNS: [x, y, z, intensity]}
 
 Each source is built by its own reader class (DATASET of the source) with its own DATA_PATH, splits, sampling,
 sweeps and DATA_AUGMENTOR; its POINT_CLOUD_RANGE, DATA_PROCESSOR and used_feature_list are replaced by the shared
@@ -32,6 +33,7 @@ import numpy as np
 from easydict import EasyDict
 
 from ..config import ConfigError, merge_new_config
+from ..schema import apply_columns
 from ..processor.sample_rng import RNG_KEY, make_rng_key, sample_rng
 from .dataset import PretrainDataset
 
@@ -106,12 +108,21 @@ class CombinedDataset(PretrainDataset):
         if "DATASET" not in cfg or "DATA_PATH" not in cfg:
             raise ConfigError(f"DATA_CONFIG.SOURCES[{index}]: a dataset config with DATASET and DATA_PATH (or a "
                               "_BASE_CONFIG_ naming one)")
+        shared = list(top.POINT_FEATURE_ENCODING.used_feature_list)
+        if cfg.get("COLUMNS") is not None:  # a folder source's columns: every shared feature must be among them
+            cfg.setdefault("POINT_FEATURE_ENCODING", EasyDict())
+            cfg.POINT_FEATURE_ENCODING.used_feature_list = list(shared)
+            apply_columns(cfg, where=f"DATA_CONFIG.SOURCES[{index}]")
+            lacking = [f for f in shared if f not in cfg.COLUMNS]
+            if lacking:
+                raise ConfigError(f"DATA_CONFIG.SOURCES[{index}].COLUMNS {cfg.COLUMNS}: no {lacking} column, but "
+                                  f"every source feeds the shared features {shared}")
         if "POINT_FEATURE_ENCODING" not in cfg:
             raise ConfigError(f"DATA_CONFIG.SOURCES[{index}] ({cfg.DATASET}): give its POINT_FEATURE_ENCODING "
-                              "(src_feature_list: the columns its reader returns)")
+                              "(src_feature_list: the columns its reader returns), or COLUMNS for a folder")
         cfg.POINT_CLOUD_RANGE = list(top.POINT_CLOUD_RANGE)
         cfg.DATA_PROCESSOR = copy.deepcopy(top.DATA_PROCESSOR)
-        cfg.POINT_FEATURE_ENCODING.used_feature_list = list(top.POINT_FEATURE_ENCODING.used_feature_list)
+        cfg.POINT_FEATURE_ENCODING.used_feature_list = shared
         cfg.POINT_FEATURE_ENCODING.encoding_type = top.POINT_FEATURE_ENCODING.encoding_type
         return cfg
 

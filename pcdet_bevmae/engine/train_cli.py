@@ -124,6 +124,8 @@ def main(argv=None):
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         validate_config(cfg)
+        from ..datasets.preflight import check_data  # the data against the config, before anything is written
+        check_data(cfg.DATA_CONFIG, root_dir=project_root(args.cfg_file), class_names=cfg.CLASS_NAMES)
     except ConfigError as err:
         raise SystemExit(f"config error in {args.cfg_file}: {err}")
 

@@ -1,0 +1,158 @@
+"""The data check `tools/train.py` runs before it writes or trains anything.
+
+`check_data(data_cfg, root_dir)` builds the dataset (so a missing or unreadable DATA_PATH, an empty folder, missing
+infos or a wrong key stop here), reads the channel count of every scan of each folder dataset without loading
+the points (the `.npy` header; a `.bin` file's size, which shows a mismatch when it is not a multiple of the
+expected column count), and prepares the first few samples. Any problem raises one `DataError` whose message
+names the file or key, what was found, what the config expects and the setting that fixes it.
+
+Files that are damaged rather than of another layout (an unreadable `.npy` header, a `.bin` size that is not a
+whole number of float32 values, an empty file) are left to training, which replaces and counts bad samples.
+"""
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from ..config import ConfigError
+from ..processor.sample_rng import RNG_KEY, make_rng_key
+from .dataset import BadSampleError
+
+FLOAT_BYTES = 4
+PROBE_SAMPLES = 5
+BIN_CANDIDATES = range(3, 9)  # column counts named for a .bin file that does not fit the expected one
+
+
+class DataError(ConfigError):
+    """The data does not fit the config (or cannot be read); the message is one line naming the fix."""
+
+
+def npy_shape(path):
+    """Shape and dtype from a .npy header (nothing else is read), or None when the header is unreadable."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            reader = {(1, 0): np.lib.format.read_array_header_1_0,
+                      (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if reader is None:
+                return None
+            shape, _, dtype = reader(f)
+            return tuple(shape), dtype
+    except (OSError, ValueError, EOFError):
+        return None
+
+
+def scan_channels(path, expected):
+    """(channels, note) of one scan against `expected` columns.
+
+    channels: the file's column count (`.npy`), `expected` for a `.bin` whose size fits it, the likeliest other
+    count for one that does not; None for a damaged file (left to training). note: a description of a mismatch.
+    """
+    path = Path(path)
+    if path.suffix == ".npy":
+        header = npy_shape(path)
+        if header is None:
+            return None, None
+        shape, dtype = header
+        if dtype.kind not in "fiu":
+            return -1, f"holds {dtype} values, not numbers"
+        if len(shape) != 2:
+            return -1, f"has shape {shape}, not [points, columns]"
+        return shape[1], None if shape[1] == expected else f"has {shape[1]} channels"
+    size = path.stat().st_size
+    if size == 0 or size % FLOAT_BYTES:
+        return None, None
+    floats = size // FLOAT_BYTES
+    if floats % expected == 0:
+        return expected, None
+    fits = [c for c in BIN_CANDIDATES if floats % c == 0]
+    if not fits:
+        return -1, (f"holds {floats} float32 values, which divide into no column count from {BIN_CANDIDATES[0]} to "
+                    f"{BIN_CANDIDATES[-1]}")
+    likely = 4 if 4 in fits else fits[0]
+    others = [str(c) for c in fits if c != likely]
+    also = f"; they also divide into {' or '.join(others)} columns" if others else ""
+    return likely, f"has {likely} channels ({floats} float32 values{also})"
+
+
+def suggest_columns(count, src):
+    """Column names for a `count`-column file: the config's own names, cut or extended."""
+    names = list(src[:count]) + [f"col{i}" for i in range(len(src), count)]
+    return ",".join(names)
+
+
+def check_folder_channels(files, root, src, where="DATA_CONFIG"):
+    """Every scan's channel count against len(src); raises DataError naming the first file that does not fit."""
+    expected = len(src)
+    counts, bad = Counter(), []
+    for path in files:
+        channels, note = scan_channels(path, expected)
+        if channels is None:
+            continue
+        counts[channels] += 1
+        if note is not None:
+            bad.append((path, channels, note))
+    if not bad:
+        return dict(counts)
+    path, channels, note = bad[0]
+    rel = Path(path).relative_to(root) if Path(path).is_relative_to(root) else path
+    head = f"{where}.DATA_PATH {root}: {rel} {note}, the config expects {expected} columns {list(src)}"
+    if channels < 0:
+        raise DataError(f"{head}; rewrite it as float32 [points, columns] or move it out of the folder")
+    seen = ", ".join(f"{n} with {c}" if c >= 0 else f"{n} unusable" for c, n in sorted(counts.items()))
+    layouts = [c for c in counts if c >= 0]
+    if len(layouts) == 1:
+        raise DataError(f"{head}; name the files' {channels} columns with --set {where}.COLUMNS "
+              f"{suggest_columns(channels, src)}")
+    majority = max(layouts, key=lambda c: (counts[c], c == expected))
+    if channels != majority:
+        fix = (f"move {rel} and the other scans that are not {majority}-channel out of the folder (scans: "
+               f"{seen} channels)")
+        if majority != expected:
+            fix += f", then name the {majority} columns with --set {where}.COLUMNS {suggest_columns(majority, src)}"
+    else:
+        fix = (f"the folder mixes layouts (scans: {seen} channels): keep one layout under DATA_PATH, then name its "
+               f"columns with --set {where}.COLUMNS {suggest_columns(majority, src)}")
+    raise DataError(f"{head}; {fix}")
+
+
+def _one_line(err):
+    text = str(err) if isinstance(err, (ValueError, OSError)) else f"{type(err).__name__}: {err}"
+    return " ".join(text.split())
+
+
+def _folders(dataset):
+    """(dataset, where) of every folder reader in `dataset` (itself, or the sources of a CombinedDataset)."""
+    from .folder import FolderDataset
+
+    if isinstance(dataset, FolderDataset):
+        return [(dataset, "DATA_CONFIG")]
+    return [(source, f"DATA_CONFIG.SOURCES[{i}]") for i, source in enumerate(getattr(dataset, "sources", []))
+            if isinstance(source, FolderDataset)]
+
+
+def check_data(data_cfg, root_dir=None, training=True, class_names=()):
+    """Raise DataError (one line) if the training data cannot be read as the config says; returns the dataset."""
+    from . import build_dataset
+
+    try:
+        dataset = build_dataset(data_cfg, list(class_names), training=training, logger=None, root_dir=root_dir)
+    except DataError:
+        raise
+    except (OSError, ValueError, KeyError, AttributeError) as err:
+        raise DataError(_one_line(err)) from None
+    for folder, where in _folders(dataset):
+        check_folder_channels(folder.all_files, folder.root_path, folder.columns, where)
+    if len(dataset) == 0:
+        raise DataError(f"DATA_CONFIG ({data_cfg.get('DATASET')}): no frames to train on")
+    reasons = []
+    for index in range(min(PROBE_SAMPLES, len(dataset))):
+        try:
+            sample = dataset.get_sample(index)
+            sample[RNG_KEY] = make_rng_key(dataset.seed, 0, index)
+            dataset.prepare_data(sample)
+            return dataset
+        except BadSampleError as err:
+            reasons.append(str(err))
+    raise DataError(f"the first {len(reasons)} samples cannot be used, e.g. {reasons[0]}; check DATA_PATH, "
+                    "POINT_CLOUD_RANGE (the scans' frame and units) and the columns")
