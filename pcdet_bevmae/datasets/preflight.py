@@ -4,7 +4,9 @@
 infos or a wrong key stop here), reads the channel count of every scan of each folder dataset without loading
 the points (the `.npy` header; a `.bin` file's size, which shows a mismatch when it is not a multiple of the
 expected column count), and prepares the first few samples. Any problem raises one `DataError` whose message
-names the file or key, what was found, what the config expects and the setting that fixes it.
+names the file or key, what was found, what the config expects and the setting that fixes it. A `.bin` size that
+fits the expected count may fit others too (12000 values are 3000 rows of 4 or 2400 of 5): up to 32 `.bin` files
+spread over the folder are also read (their first 1024 rows), and their values decide (`bin_layout_from_values`).
 
 Files that are damaged rather than of another layout (an unreadable `.npy` header, a `.bin` size that is not a
 whole number of float32 values, an empty file) are left to training, which replaces and counts bad samples.
@@ -21,6 +23,9 @@ from .dataset import BadSampleError
 FLOAT_BYTES = 4
 PROBE_SAMPLES = 5
 BIN_CANDIDATES = range(3, 9)  # column counts named for a .bin file that does not fit the expected one
+CONTENT_CHECKS = 32  # .bin files (spread over the folder) whose first values are read for the layout
+CONTENT_ROWS = 1024
+CONTENT_RATIO = 5.0
 
 
 class DataError(ConfigError):
@@ -42,11 +47,43 @@ def npy_shape(path):
         return None
 
 
-def scan_channels(path, expected):
+def bin_layout_from_values(path, expected, rows=CONTENT_ROWS):
+    """(count, ratio) when a `.bin` file's first values read as `count` columns rather than `expected`, else
+    (None, None).
+
+    A lidar driver writes points in firing order, so read with the right column count consecutive points lie
+    centimetres apart, and with a wrong one each row's x, y, z come from different columns (metres apart). The
+    median step between consecutive rows' x, y, z is compared across counts: another count (not a multiple of
+    `expected`) must give steps CONTENT_RATIO times shorter. Scans stored in no particular order give no verdict.
+    """
+    values = np.fromfile(path, dtype=np.float32, count=rows * BIN_CANDIDATES[-1]).astype(np.float64)
+
+    def step(count):
+        table = values[:len(values) // count * count].reshape(-1, count)[:rows, :3]
+        if len(table) < 16:
+            return None
+        d = np.abs(np.diff(table, axis=0)).sum(axis=1)
+        d = d[np.isfinite(d)]
+        return float(np.median(d)) if len(d) else None
+
+    own = step(expected)
+    if not own:
+        return None, None
+    for count in BIN_CANDIDATES:
+        if count == expected or count % expected == 0:
+            continue
+        other = step(count)
+        if other is not None and other * CONTENT_RATIO < own:
+            return count, own / max(other, 1e-12)
+    return None, None
+
+
+def scan_channels(path, expected, read_values=False):
     """(channels, note) of one scan against `expected` columns.
 
-    channels: the file's column count (`.npy`), `expected` for a `.bin` whose size fits it, the likeliest other
-    count for one that does not; None for a damaged file (left to training). note: a description of a mismatch.
+    channels: the file's column count (`.npy`); for a `.bin`, `expected` when its size fits it (and, with
+    read_values, its first values do not read better as another count), else the likeliest other count; None for a
+    damaged file (left to training). note: a description of a mismatch.
     """
     path = Path(path)
     if path.suffix == ".npy":
@@ -64,7 +101,13 @@ def scan_channels(path, expected):
         return None, None
     floats = size // FLOAT_BYTES
     if floats % expected == 0:
-        return expected, None
+        if not read_values:
+            return expected, None
+        count, ratio = bin_layout_from_values(path, expected)
+        if count is None:
+            return expected, None
+        return count, (f"has {count} channels by its values ({floats} float32 values: they also divide into "
+                       f"{expected} columns, but consecutive points lie {ratio:.0f}x closer read as {count})")
     fits = [c for c in BIN_CANDIDATES if floats % c == 0]
     if not fits:
         return -1, (f"holds {floats} float32 values, which divide into no column count from {BIN_CANDIDATES[0]} to "
@@ -85,10 +128,15 @@ def check_folder_channels(files, root, src, where="DATA_CONFIG"):
     """Every scan's channel count against len(src); raises DataError naming the first file that does not fit."""
     expected = len(src)
     counts, bad = Counter(), []
-    for path in files:
-        channels, note = scan_channels(path, expected)
+    bins = [i for i, path in enumerate(files) if Path(path).suffix == ".bin"]
+    spread = np.linspace(0, len(bins) - 1, min(CONTENT_CHECKS, len(bins))).round().astype(int) if bins else []
+    to_read = {bins[k] for k in spread}
+    for i, path in enumerate(files):
+        channels, note = scan_channels(path, expected, read_values=i in to_read)
         if channels is None:
             continue
+        if Path(path).suffix == ".bin" and note is None and i not in to_read:
+            continue  # its size fits, its values unread: no evidence either way for the folder's layout
         counts[channels] += 1
         if note is not None:
             bad.append((path, channels, note))
