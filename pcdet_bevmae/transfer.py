@@ -13,6 +13,7 @@
 Nothing here imports OpenPCDet: the VFE / encoder classes come from the caller (OpenPCDet's registries through
 compat/openpcdet.py when it is installed, else the project's own layer-for-layer copies).
 """
+import ast
 import logging
 import os
 import tempfile
@@ -183,7 +184,35 @@ def format_encoder(info):
     return ", ".join(parts)
 
 
-def mismatch_hints(plan, target_state, source_state):
+def first_layer_hint(ckpt_in, det_in, det_features=None, ckpt_features=None, ckpt="CKPT"):
+    """Why the first layer does not load (its last dim is the number of point features) and the export that fits
+    it to the detector."""
+    det = input_channel_order(det_features) if det_features else None
+    theirs = input_channel_order(ckpt_features) if ckpt_features else None
+    if theirs is None or len(theirs) != ckpt_in or det is None:
+        return (f"the checkpoint's first layer takes {ckpt_in} point features, the detector feeds "
+                f"{det_in}{f' {det}' if det else ''}: pre-train with the detector's "
+                "POINT_FEATURE_ENCODING, or adapt the first layer with tools/export_pretrained.py --keep_features "
+                "<the detector's features> --feature_list <the checkpoint's features> (--zero_new_features for "
+                "features it was not pre-trained on)")
+    new = [f for f in det if f not in theirs]
+    dropped = [f for f in theirs if f not in det]
+    why = f"the checkpoint's first layer was pre-trained on {ckpt_in} point features {theirs}, the detector feeds " \
+          f"{len(det)} {det}"
+    parts = []
+    if new:
+        parts.append(f"{new} {'has' if len(new) == 1 else 'have'} no pre-trained weights")
+    if dropped:
+        parts.append(f"{dropped} {'is' if len(dropped) == 1 else 'are'} not fed by the detector")
+    command = (f"python tools/export_pretrained.py --ckpt {ckpt} --out backbone_{len(det)}ch.pth --keep_features "
+               f"{','.join(det)}" + (" --zero_new_features" if new else ""))
+    effect = (f" ({', '.join(new)}: zero-initialised weights, so the layer computes what it learnt until "
+              "fine-tuning trains them)") if new else ""
+    return f"{why}: {'; '.join(parts)}. Fit the first layer to the detector with `{command}`{effect}, then " \
+           f"fine-tune with --pretrained_model backbone_{len(det)}ch.pth"
+
+
+def mismatch_hints(plan, target_state, source_state, det_features=None, ckpt_features=None, ckpt="CKPT"):
     """Sentences that say why encoder weights do not load and what to do about it."""
     hints = []
     model_enc, ckpt_enc = describe_encoder(target_state), describe_encoder(source_state)
@@ -202,10 +231,8 @@ def mismatch_hints(plan, target_state, source_state):
                      "in the detector config")
     first = next((e for e in plan.entries if e.key == FIRST_LAYER_KEY and e.status == "mismatch"), None)
     if first is not None and model_enc["in_channels"] != ckpt_enc["in_channels"]:
-        hints.append(f"the checkpoint's first layer takes {ckpt_enc['in_channels']} point features, the "
-                     f"detector feeds {model_enc['in_channels']}: pre-train with the detector's "
-                     "POINT_FEATURE_ENCODING, or adapt the first layer with tools/export_pretrained.py "
-                     "--keep_features <the detector's features>")
+        hints.append(first_layer_hint(ckpt_enc["in_channels"], model_enc["in_channels"], det_features, ckpt_features,
+                                      ckpt))
     return hints
 
 
@@ -404,11 +431,18 @@ def check_transfer(ckpt, cfg_file, base_dir=None, builder="auto", out=print, max
             "(OpenPCDet's loader and ours):")
         for e in converted[:max_lines]:
             out(f"  {e.key}: {e.found} -> {e.expected}")
+    ckpt_features = _known_features(ckpt, state)
     mismatched = plan.with_status("mismatch")
     if mismatched:
         out(f"shape mismatches: {len(mismatched)}")
         for e in mismatched[:max_lines]:
-            out(f"  {e.key}: detector {e.expected}, checkpoint {e.found}")
+            why = ""
+            if e.key == FIRST_LAYER_KEY and e.expected and e.found and e.expected[:-1] == e.found[:-1]:
+                named = input_channel_order(ckpt_features) if ckpt_features else None
+                named = f" {named}" if named and len(named) == e.found[-1] else ""
+                why = (f"  (the last dim is the number of point features: the detector feeds {e.expected[-1]} "
+                       f"{input_channel_order(features)}, the checkpoint was pre-trained on {e.found[-1]}{named})")
+            out(f"  {e.key}: detector {e.expected}, checkpoint {e.found}{why}")
     missing = plan.with_status("missing")
     if missing:
         out(f"missing from the checkpoint: {len(missing)}")
@@ -427,7 +461,6 @@ def check_transfer(ckpt, cfg_file, base_dir=None, builder="auto", out=print, max
                 "cfgs/nuscenes/bevmae_transfusion_lidar.yaml")
         elif dropped_bb:
             out(f"  note: {len(dropped_bb)} backbone_3d weights of the checkpoint have no place in this encoder")
-    ckpt_features = _known_features(ckpt, state)
     if ckpt_features is not None:
         theirs, ours = input_channel_order(ckpt_features), input_channel_order(features)
         if theirs != ours and len(theirs) == len(ours):
@@ -438,7 +471,8 @@ def check_transfer(ckpt, cfg_file, base_dir=None, builder="auto", out=print, max
     bad = plan.not_updated()
     total = len(plan.entries)
     if bad:
-        for hint in mismatch_hints(plan, target, ckpt_state):
+        for hint in mismatch_hints(plan, target, ckpt_state, det_features=features, ckpt_features=ckpt_features,
+                                   ckpt=ckpt):
             out(f"hint: {hint}")
         out(f"RESULT: FAIL - {len(bad)} of {total} encoder weights would keep their initial values")
         return 1
@@ -471,14 +505,41 @@ def _features_from_cfg(cfg_file):
         cfg = cfg_from_yaml_file(cfg_file)
     except ConfigError:
         cfg = load_detector_config(cfg_file, base_dir=_PROJECT_ROOT)
+    from .schema import apply_columns
+
+    apply_columns(cfg.DATA_CONFIG)
     return list(cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list)
+
+
+LOGGED_FEATURES = "cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list: "
+
+
+def features_from_run_log(run_dir):
+    """(used_feature_list, log file) as the newest train_*.log of a run folder records it (after `--set` and
+    DATA_CONFIG.COLUMNS), or (None, None)."""
+    for log_file in sorted(Path(run_dir).glob("train_*.log"), reverse=True):
+        try:
+            lines = log_file.read_text(errors="replace").splitlines()
+        except OSError:
+            continue
+        for line in reversed(lines):
+            if LOGGED_FEATURES in line:
+                try:
+                    value = ast.literal_eval(line.split(LOGGED_FEATURES, 1)[1].strip())
+                except (ValueError, SyntaxError):
+                    break
+                if isinstance(value, list) and all(isinstance(v, str) for v in value):
+                    return value, log_file
+                break
+    return None, None
 
 
 def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None):
     """(feature list of the checkpoint's first layer, where it came from).
 
     In order: `feature_list` given, `pretrain_cfg` given, a `used_feature_list` stored in the checkpoint, the
-    config copy that tools/train.py leaves in the run folder (<run>/ckpt/<ckpt>.pth -> <run>/*.yaml).
+    config the run's log records (<run>/ckpt/<ckpt>.pth -> <run>/train_*.log: with `--set` and COLUMNS applied),
+    the config copy that tools/train.py leaves in the run folder (<run>/*.yaml).
     """
     if feature_list:
         return list(feature_list), "--feature_list"
@@ -488,6 +549,9 @@ def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None):
     if isinstance(stored, (list, tuple)) and stored:
         return list(stored), "the checkpoint"
     run_dir = Path(ckpt).resolve().parent.parent
+    logged, log_file = features_from_run_log(run_dir)
+    if logged:
+        return logged, f"the run's log {log_file}"
     candidates = sorted(run_dir.glob("*.yaml"))
     if len(candidates) == 1:
         try:
@@ -498,9 +562,12 @@ def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None):
     return None, None
 
 
-def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretrain_cfg=None, out=print):
+def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretrain_cfg=None, out=print,
+                    zero_new_features=False):
     """Write a checkpoint holding only `backbone_3d.*` (plus version), optionally with the first layer's input
-    channels reduced / reordered to `keep_features`. Returns the written state."""
+    channels reduced / reordered to `keep_features`. With `zero_new_features`, features of `keep_features` the
+    checkpoint was not pre-trained on get zero weights: the first layer then computes exactly what it learnt, and
+    fine-tuning trains the new channels from zero. Returns the written state."""
     state = load_checkpoint(ckpt)
     source = state["model_state"]
     backbone = OrderedDict((k, v) for k, v in source.items() if k.startswith("backbone_3d."))
@@ -533,14 +600,18 @@ def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretr
                                 "layer's input channels): pass --pretrain_cfg CFG or --feature_list x,y,z,...")
         if len(set(keep)) != len(keep):
             raise TransferError(f"--keep_features {keep}: a feature is listed twice")
-        absent = [f for f in keep if f not in channels]
-        if absent:
-            raise TransferError(f"--keep_features: {absent} not among the pre-training features {channels}")
         if not set(XYZ) <= set(keep):
             raise TransferError(f"--keep_features {keep}: OpenPCDet's point encoding always feeds x, y, z; keep them")
+        absent = [f for f in keep if f not in channels]
+        if absent and not zero_new_features:
+            raise TransferError(f"--keep_features: {absent} not among the pre-training features {channels}; to feed "
+                                "them to the detector with zero-initialised weights (the first layer then computes "
+                                "what it was pre-trained to, and fine-tuning trains the new channels), add "
+                                "--zero_new_features")
         new_channels = input_channel_order(keep)
-        index = torch.tensor([channels.index(f) for f in new_channels])
-        backbone[FIRST_LAYER_KEY] = first.index_select(channel_dim, index).contiguous().clone()
+        zero = torch.zeros_like(first.select(channel_dim, 0))
+        columns = [first.select(channel_dim, channels.index(f)) if f in channels else zero for f in new_channels]
+        backbone[FIRST_LAYER_KEY] = torch.stack(columns, dim=channel_dim).contiguous()
         channels = new_channels
 
     version = state.get("version") or f"pcdet_bevmae+{__version__}"
@@ -558,6 +629,8 @@ def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretr
     if keep_features:
         out(f"  first layer {FIRST_LAYER_KEY}: {first_before} -> {tuple(backbone[FIRST_LAYER_KEY].shape)}, "
             f"input channels {channels}")
+        if absent:
+            out(f"  zero-initialised input channels (not pre-trained): {absent}")
     else:
         out(f"  first layer {FIRST_LAYER_KEY}: {first_before} (unchanged)")
     if dropped:

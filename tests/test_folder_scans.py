@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 from easydict import EasyDict
 
 from pcdet_bevmae.config import ConfigError, cfg_from_list, cfg_from_yaml_file
@@ -140,6 +141,28 @@ def test_four_column_folder_trains_a_four_channel_encoder_with_columns(tmp_path)
     state = torch.load(out / "ckpt" / "checkpoint_epoch_1.pth", map_location="cpu", weights_only=True)
     assert tuple(state["model_state"]["backbone_3d.conv_input.0.weight"].shape) == (16, 3, 3, 3, 4)
     assert tuple(state["model_state"]["vfe.bevmae_token.weight"].shape)[-1] == 4
+
+    # check_transfer against a 5-feature detector names the first layer, the features (from the run's log) and
+    # the export that fits it
+    from pcdet_bevmae.transfer import check_transfer
+
+    detector = tmp_path / "centerpoint5.yaml"
+    features = ["x", "y", "z", "intensity", "elongation"]
+    detector.write_text(yaml.safe_dump({
+        "CLASS_NAMES": ["car"], "DATA_CONFIG": {
+            "POINT_CLOUD_RANGE": [-75.2, -75.2, -2, 75.2, 75.2, 4],
+            "POINT_FEATURE_ENCODING": {"encoding_type": "absolute_coordinates_encoding", "used_feature_list": features,
+                                       "src_feature_list": features},
+            "DATA_PROCESSOR": [{"NAME": "transform_points_to_voxels", "VOXEL_SIZE": [0.1, 0.1, 0.15],
+                                "MAX_POINTS_PER_VOXEL": 5, "MAX_NUMBER_OF_VOXELS": {"train": 10, "test": 10}}]},
+        "MODEL": {"NAME": "CenterPoint", "VFE": {"NAME": "MeanVFE"}, "BACKBONE_3D": {"NAME": "VoxelResBackBone8x"},
+                  "MAP_TO_BEV": {"NAME": "HeightCompression", "NUM_BEV_FEATURES": 256}}}))
+    lines = []
+    ckpt = out / "ckpt" / "checkpoint_epoch_1.pth"
+    assert check_transfer(ckpt, detector, builder="project", out=lines.append) == 1
+    text = "\n".join(lines)
+    assert "the checkpoint was pre-trained on 4 ['x', 'y', 'z', 'intensity']" in text
+    assert f"--ckpt {ckpt} --out backbone_5ch.pth --keep_features x,y,z,intensity,elongation --zero_new_features" in text
 
 
 # ------------------------------------------------------------------------------------------ every shipped config

@@ -498,3 +498,71 @@ def test_hand_off_arguments(det_tree, ckpts, tmp_path, monkeypatch):
         finetune.openpcdet_argv([], cfg, det_tree["centerpoint"], tools)
     with pytest.raises(finetune.FineTuneError, match="PRETRAINED_STRICT"):
         finetune.pretrained_strict(EasyDict(PRETRAINED_STRICT="no"))
+
+
+# --------------------------------------------------------------------------------------------- 4 -> 5 features
+
+def test_export_zero_new_features_gives_a_four_feature_checkpoint_to_a_five_feature_detector(ckpts, tmp_path):
+    xyzi = tmp_path / "xyzi.pth"
+    export_backbone(ckpts["res"], xyzi, keep_features=["x", "y", "z", "intensity"], feature_list=WAYMO_FEATURES,
+                    out=lambda _: None)
+    four = torch.load(xyzi, weights_only=True)["model_state"][FIRST_LAYER_KEY]
+    with pytest.raises(TransferError, match="add --zero_new_features"):
+        export_backbone(xyzi, tmp_path / "five.pth", keep_features=WAYMO_FEATURES, out=lambda _: None)
+    assert not (tmp_path / "five.pth").exists()
+    lines = []
+    export_backbone(xyzi, tmp_path / "five.pth", keep_features=WAYMO_FEATURES, zero_new_features=True,
+                    out=lines.append)
+    state = torch.load(tmp_path / "five.pth", weights_only=True)
+    five = state["model_state"][FIRST_LAYER_KEY]
+    assert tuple(five.shape) == (16, 3, 3, 3, 5) and state["used_feature_list"] == WAYMO_FEATURES
+    # the pre-trained channels are the original ones (from the Waymo model itself), elongation's are zero
+    original = ckpts["res_model"].state_dict()[FIRST_LAYER_KEY]
+    assert torch.equal(five[..., :4], original[..., :4]) and not five[..., 4].any()
+    # so the layer computes on x, y, z, intensity, elongation what it computed on x, y, z, intensity
+    feats = torch.randn(27, 5)
+    taps = feats.reshape(3, 3, 3, 5)
+    np.testing.assert_allclose(torch.einsum("odhwc,dhwc->o", five, taps).numpy(),
+                               torch.einsum("odhwc,dhwc->o", original[..., :4], taps[..., :4]).numpy(), rtol=1e-5)
+    assert "zero-initialised input channels (not pre-trained): ['elongation']" in "\n".join(lines)
+
+
+def four_feature_run(tmp_path):
+    """A pre-training run folder as tools/train.py leaves it after `--set DATA_CONFIG.COLUMNS x,y,z,intensity`:
+    a 4-channel checkpoint, the unchanged 5-feature config copy and the log recording the resolved features."""
+    cfg = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
+    cfg.DATA_CONFIG.DATASET = "FolderDataset"
+    cfg.DATA_CONFIG.COLUMNS = "x,y,z,intensity"
+    validate_config(cfg)
+    model = build_network(cfg.MODEL, num_class=3, dataset=FakeDataset(cfg))
+    run = tmp_path / "run"
+    (run / "ckpt").mkdir(parents=True)
+    (run / "bevmae_pretrain.yaml").write_text((REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml").read_text())
+    (run / "train_20261201-120000.log").write_text(
+        "2026-12-01 12:00:00,000   INFO  cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: "
+        "['x', 'y', 'z', 'intensity']\n"
+        "2026-12-01 12:00:00,000   INFO  cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list: "
+        "['x', 'y', 'z', 'intensity']\n")
+    return save(model, run / "ckpt" / "checkpoint_epoch_1.pth"), model
+
+
+def test_check_transfer_says_why_a_four_feature_checkpoint_misses_a_five_feature_detector(det_tree, tmp_path):
+    ckpt, model = four_feature_run(tmp_path)
+    code, text = run_check(ckpt, det_tree["centerpoint"])
+    assert code == 1 and "backbone_3d: 141/142" in text
+    assert (f"{FIRST_LAYER_KEY}: detector (16, 3, 3, 3, 5), checkpoint (16, 3, 3, 3, 4)  (the last dim is the number "
+            "of point features: the detector feeds 5 ['x', 'y', 'z', 'intensity', 'elongation'], the checkpoint was "
+            "pre-trained on 4 ['x', 'y', 'z', 'intensity'])") in text
+    assert "['elongation'] has no pre-trained weights" in text
+    command = (f"python tools/export_pretrained.py --ckpt {ckpt} --out backbone_5ch.pth --keep_features "
+               "x,y,z,intensity,elongation --zero_new_features")
+    assert command in text
+    # the command it names, run from the tool, gives a checkpoint every encoder weight of the detector takes
+    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), *command.split()[2:]],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "pre-training features (from the run's log" in proc.stdout
+    code, text = run_check(tmp_path / "backbone_5ch.pth", det_tree["centerpoint"])
+    assert code == 0, text
+    exported = torch.load(tmp_path / "backbone_5ch.pth", weights_only=True)["model_state"][FIRST_LAYER_KEY]
+    assert torch.equal(exported[..., :4], model.state_dict()[FIRST_LAYER_KEY]) and not exported[..., 4].any()

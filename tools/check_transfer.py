@@ -10,6 +10,8 @@ would load, shape mismatches, weights the checkpoint lacks, spconv 1.x layouts (
 `_BASE_CONFIG_` paths in the detector config resolve as OpenPCDet resolves them, from its tools/ folder: by
 default the folder holding the config's `cfgs/` tree (OpenPCDet/tools for a stock config such as
 OpenPCDet/tools/cfgs/waymo_models/centerpoint.yaml); use --base_dir for a config kept elsewhere.
+A first layer that differs only in its last dim (the point features) is named with both feature lists and the
+`tools/export_pretrained.py --keep_features ... [--zero_new_features]` command that fits it to the detector.
 Exit status: 0 all encoder weights load, 1 some would not, 2 the checkpoint or config cannot be used.
 """
 import argparse

@@ -3,12 +3,17 @@
     python tools/export_pretrained.py --ckpt output/.../checkpoint_epoch_20.pth --out bevmae_backbone.pth
     python tools/export_pretrained.py --ckpt CKPT --out xyz.pth --keep_features x,y,z          # cross-dataset
     python tools/export_pretrained.py --ckpt CKPT --out nus4.pth --keep_features x,y,z,intensity
+    python tools/export_pretrained.py --ckpt CKPT4 --out waymo5.pth --keep_features x,y,z,intensity,elongation \
+        --zero_new_features                       # a 4-feature checkpoint for a 5-feature detector
 
 The output holds `model_state` with the `backbone_3d.*` weights only (no decoder, point token or global_step),
 `version`, and `used_feature_list` (the first layer's input channels, when known). With --keep_features the
 first layer's input channels (the last dim of backbone_3d.conv_input.0.weight [16,3,3,3,C]) are kept by name,
 in OpenPCDet's order (x, y, z, then the others as listed); the names of the checkpoint's channels come from
---feature_list, --pretrain_cfg, the checkpoint, or the config copy tools/train.py leaves in the run folder.
+--feature_list, --pretrain_cfg, the checkpoint, or the run folder tools/train.py leaves (its log, then its config
+copy). A feature the checkpoint was not pre-trained on (e.g. elongation, after pre-training on a folder of x, y, z,
+intensity scans) is refused unless --zero_new_features gives it zero weights: the first layer then computes exactly
+what it learnt, and fine-tuning trains the new channel.
 The file is written atomically.
 """
 import argparse
@@ -31,6 +36,8 @@ def parse_args(argv=None):
     parser.add_argument("--out", required=True, help="output .pth")
     parser.add_argument("--keep_features", default=None,
                         help="comma-separated point features the detector feeds, e.g. x,y,z or x,y,z,intensity")
+    parser.add_argument("--zero_new_features", action="store_true",
+                        help="give --keep_features the checkpoint lacks zero-initialised first-layer weights")
     parser.add_argument("--feature_list", default=None,
                         help="comma-separated names of the checkpoint's input features (its used_feature_list)")
     parser.add_argument("--pretrain_cfg", default=None, help="the pre-training config (for its used_feature_list)")
@@ -43,7 +50,7 @@ def main(argv=None):
         export_backbone(args.ckpt, args.out,
                         keep_features=parse_feature_list(args.keep_features) if args.keep_features else None,
                         feature_list=parse_feature_list(args.feature_list) if args.feature_list else None,
-                        pretrain_cfg=args.pretrain_cfg)
+                        pretrain_cfg=args.pretrain_cfg, zero_new_features=args.zero_new_features)
     except (TransferError, CheckpointError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
