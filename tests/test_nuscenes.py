@@ -11,14 +11,17 @@ A point 3 m along the lidar's x in sweep L1 is at car (1, 3, 2), global (9, 23, 
 import importlib.util
 import json
 import logging
+import os
 import pickle
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from easydict import EasyDict
 
-from pcdet_bevmae.config import cfg_from_yaml_file
+from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file
 from pcdet_bevmae.datasets import build_dataset
 from pcdet_bevmae.datasets.nuscenes import STREAM_SWEEPS, choose_sweeps, remove_ego_points
 
@@ -248,9 +251,10 @@ def token(*parts):
     return "-".join(str(p) for p in parts)
 
 
-def write_nuscenes_tables(root):
+def write_nuscenes_tables(root, names=("scene-0061", "scene-0103")):
     """A v1.0-mini-named dataset: scene-0061 (mini_train) is the scene of the module docstring with a CAM_FRONT
-    image per sample and three boxes; scene-0103 (mini_val) has one key frame and no camera. Returns the dataroot."""
+    image per sample and three boxes; scene-0103 (mini_val) has one key frame and no camera. `names` renames the
+    two scenes. Returns the dataroot."""
     data_root = root / VERSION
     tables = {name: [] for name in ("category", "attribute", "visibility", "instance", "sensor",
                                     "calibrated_sensor", "ego_pose", "log", "scene", "sample", "sample_data",
@@ -297,7 +301,7 @@ def write_nuscenes_tables(root):
         {"token": "s0", "timestamp": T0, "prev": "", "next": "s1", "scene_token": "scene-a"},
         {"token": "s1", "timestamp": T0 + 150_000, "prev": "s0", "next": "", "scene_token": "scene-a"}]
     tables["scene"].append({"token": "scene-a", "log_token": "log0", "nbr_samples": 2, "first_sample_token": "s0",
-                            "last_sample_token": "s1", "name": "scene-0061", "description": ""})
+                            "last_sample_token": "s1", "name": names[0], "description": ""})
 
     # scene-0103: one key frame, no camera, no history
     sample_data("M0", "m0", T0 + 5_000_000, (50, 50, 0), 0.0, True,
@@ -306,7 +310,7 @@ def write_nuscenes_tables(root):
     tables["sample"].append({"token": "m0", "timestamp": T0 + 5_000_000, "prev": "", "next": "",
                              "scene_token": "scene-b"})
     tables["scene"].append({"token": "scene-b", "log_token": "log0", "nbr_samples": 1, "first_sample_token": "m0",
-                            "last_sample_token": "m0", "name": "scene-0103", "description": ""})
+                            "last_sample_token": "m0", "name": names[1], "description": ""})
 
     # boxes: a car seen in s0 and s1 (moving +x at 10 m/s in the world), one with no points, an animal
     def annotation(tok, sample_tok, inst, xyz, yaw, lidar_pts, radar_pts, prev="", nxt=""):
@@ -396,3 +400,47 @@ def test_builder_without_devkit_or_tables_says_what_to_do(tmp_path, monkeypatch)
     create_infos = load_create_infos()
     with pytest.raises(SystemExit, match="no nuScenes tables|nuscenes-devkit"):
         create_infos.main(["nuscenes", "--root", str(tmp_path), "--version", VERSION, "--quiet"])
+
+
+def test_scenes_outside_the_versions_splits_stop_before_writing(tmp_path):
+    """Trainval scenes (scene-0001: train, scene-0003: val) laid out as v1.0-mini match none of its splits."""
+    pytest.importorskip("nuscenes", reason="nuscenes-devkit not installed (pip install .[nuscenes])")
+    data_root = write_nuscenes_tables(tmp_path, names=("scene-0001", "scene-0003"))
+    before = sorted(p.name for p in data_root.iterdir())
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "create_infos.py"), "nuscenes", "--root",
+                           str(tmp_path), "--version", VERSION, "--quiet"], capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("create_infos nuscenes: none of the 2 scene(s) on disk is in v1.0-mini's splits "
+                               "(mini_train, mini_val): scene-0001 (v1.0-trainval's train split), scene-0003 "
+                               "(v1.0-trainval's val split)")
+    assert "--version v1.0-trainval" in lines[0] and "--split all" in lines[0]
+    assert "nuscenes_infos_10sweeps_all.pkl" in lines[0]
+    assert sorted(p.name for p in data_root.iterdir()) == before  # nothing written
+
+    # --split all: every scene on disk in one info file, which the reader takes through INFO_PATH
+    create_infos = load_create_infos()
+    assert create_infos.main(["nuscenes", "--root", str(tmp_path), "--version", VERSION, "--split", "all",
+                              "--quiet"]) == 0
+    assert sorted(set(p.name for p in data_root.iterdir()) - set(before)) == ["nuscenes_infos_10sweeps_all.pkl"]
+    with open(data_root / "nuscenes_infos_10sweeps_all.pkl", "rb") as f:
+        infos = pickle.load(f)
+    assert [i["token"] for i in infos] == ["s0", "s1", "m0"]  # the samples written above, in table order
+    cfg = nuscenes_cfg(tmp_path)
+    cfg_from_list(["DATA_CONFIG.INFO_PATH.train", "nuscenes_infos_10sweeps_all.pkl"], cfg)
+    ds = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    assert len(ds) == 3
+    np.testing.assert_allclose(rows_with_intensity(ds.get_sample(1)["points"], 10.0)[:, :3], [IN_KEY_FRAME["L1"]],
+                               atol=1e-5)
+
+
+def test_scenes_partly_outside_the_splits_are_named(tmp_path, capsys):
+    pytest.importorskip("nuscenes", reason="nuscenes-devkit not installed (pip install .[nuscenes])")
+    data_root = write_nuscenes_tables(tmp_path, names=("scene-0061", "scene-0003"))  # mini_train, trainval val
+    summary = load_create_infos()
+    assert summary.main(["nuscenes", "--root", str(tmp_path), "--version", VERSION, "--quiet"]) == 0
+    assert "1 scene(s) on disk are in none of v1.0-mini's splits and were left out: scene-0003" in capsys.readouterr().out
+    with open(data_root / "nuscenes_infos_10sweeps_val.pkl", "rb") as f:
+        assert pickle.load(f) == []

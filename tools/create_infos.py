@@ -1,7 +1,8 @@
 """Prepare datasets for BEV-MAE pre-training.
 
-    python tools/create_infos.py nuscenes --root data/nuscenes --version v1.0-trainval [--max_sweeps 10]
-        nuScenes tables -> DATA_PATH/VERSION/nuscenes_infos_10sweeps_{train,val}.pkl (needs nuscenes-devkit)
+    python tools/create_infos.py nuscenes --root data/nuscenes --version v1.0-trainval [--max_sweeps 10] [--split all]
+        nuScenes tables -> DATA_PATH/VERSION/nuscenes_infos_10sweeps_{train,val}.pkl (needs nuscenes-devkit);
+        --split all: every scene on disk -> nuscenes_infos_10sweeps_all.pkl
     python tools/create_infos.py waymo --raw DIR_OF_TFRECORDS --out data/waymo [--workers 8] [--split auto]
         Waymo tfrecords -> OpenPCDet's processed layout (no TensorFlow); finished sequences are skipped
 
@@ -46,6 +47,9 @@ def parse_args(argv=None):
                      help="DATA_PATH: holds VERSION/ (the tables in VERSION/VERSION/, samples/, sweeps/)")
     nus.add_argument("--version", default="v1.0-trainval", choices=["v1.0-trainval", "v1.0-test", "v1.0-mini"])
     nus.add_argument("--max_sweeps", type=int, default=10, help="key frame + MAX_SWEEPS - 1 sweeps per info")
+    nus.add_argument("--split", choices=["official", "all"], default="official",
+                     help="official: the release's splits, one info file each; all: every scene on disk in one file, "
+                          "nuscenes_infos_<S>sweeps_all.pkl, for pre-training")
     nus.add_argument("--no_annos", action="store_true", help="leave the boxes out of the infos")
     nus.add_argument("--quiet", action="store_true")
 
@@ -68,7 +72,8 @@ def main(argv=None):
         builder = _load("nuscenes_infos", "_bevmae_nuscenes_infos")
         try:
             summary = builder.build_nuscenes_infos(args.root, args.version, max_sweeps=args.max_sweeps,
-                                                   with_annos=not args.no_annos, verbose=not args.quiet)
+                                                   with_annos=not args.no_annos, verbose=not args.quiet,
+                                                   split=args.split)
         except (ImportError, FileNotFoundError, ValueError) as err:
             raise SystemExit(f"create_infos nuscenes: {err}")
         print(json.dumps(summary, indent=1))

@@ -78,7 +78,11 @@ class NuScenesDataset(PretrainDataset):
         interval = dataset_cfg.get("SAMPLED_INTERVAL", {}).get(self.mode, 1)
         self.infos = self.infos[::interval]
         if not self.infos:
-            raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}")
+            raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}: its "
+                             "scenes are in none of that split; for pre-training build infos of every scene on disk "
+                             f"(`python tools/create_infos.py nuscenes --root {self.root_path} --version "
+                             f"{self.version} --split all`) and add --set DATA_CONFIG.INFO_PATH.{self.mode} "
+                             f"nuscenes_infos_{self.max_sweeps}sweeps_all.pkl")
         # OpenPCDet merges what the infos list, repeats included: the first frame of a scene lists itself 9 times
         # (so its points are there 10 times), the next ones repeat their earliest sweep. True merges each file once.
         self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", False))
@@ -101,7 +105,8 @@ class NuScenesDataset(PretrainDataset):
                 raise FileNotFoundError(
                     f"{path} not found: DATA_CONFIG.DATA_PATH/VERSION must hold the info files of INFO_PATH; build "
                     f"them with `python tools/create_infos.py nuscenes --root {self.root_path} "
-                    f"--version {self.version}`")
+                    f"--version {self.version}` (add --split all for one file of every scene on disk, then --set "
+                    f"DATA_CONFIG.INFO_PATH.{self.mode} nuscenes_infos_{self.max_sweeps}sweeps_all.pkl)")
             try:
                 with open(path, "rb") as f:
                     loaded = pickle.load(f)

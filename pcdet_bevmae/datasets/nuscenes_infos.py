@@ -3,7 +3,10 @@
     python tools/create_infos.py nuscenes --root data/nuscenes --version v1.0-trainval [--max_sweeps 10]
 
 reads DATA_PATH/VERSION/VERSION/*.json (the tables) and writes DATA_PATH/VERSION/nuscenes_infos_<S>sweeps_<split>.pkl
-(train and val; test for v1.0-test; the v1.0-mini scenes split into its mini_train / mini_val). Each info has the
+(train and val; test for v1.0-test; the v1.0-mini scenes split into its mini_train / mini_val). A release none of
+whose scenes on disk is in its splits (e.g. trainval scenes laid out as v1.0-mini) stops before writing, naming
+the scenes and the release whose splits hold them. `--split all` writes every scene on disk, whatever the splits,
+to one file, nuscenes_infos_<S>sweeps_all.pkl, for pre-training (which reads no labels). Each info has the
 fields of OpenPCDet's infos: `lidar_path`, `cam_front_path`, `cam_intrinsic`, `token`, `sweeps`, `ref_from_car`,
 `car_from_global`, `timestamp`, and, outside the test split, the boxes in the key frame's lidar frame
 (`gt_boxes` [N, 9] x, y, z, dx, dy, dz, yaw, vx, vy; `gt_boxes_velocity`, `gt_names`, `gt_boxes_token`,
@@ -50,6 +53,9 @@ DETECTION_NAMES = {
     "vehicle.trailer": "trailer",
     "vehicle.truck": "truck",
 }
+
+ALL_SPLIT = "all"
+SPLIT_CHOICES = ("official", ALL_SPLIT)
 
 INSTALL_HINT = ("the nuScenes info builder needs the nuscenes-devkit: `pip install .[nuscenes]` (it pins numpy < 2; "
                 "use an environment of its own, see the README)")
@@ -176,10 +182,44 @@ def _dump(obj, path):
     os.replace(tmp, path)
 
 
-def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_annos=True, verbose=True, log=print):
-    """Write the info files; returns a summary dict (frames per split, skipped scenes and frames, sweep files)."""
+def _names(names, limit=5):
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def official_home(name, scene_splits, version):
+    """'v1.0-trainval's train split' for a scene name, from the splits of the other releases; None if in none."""
+    homes = [f"{other}'s {devkit_split} split" for other, splits in VERSION_SPLITS.items() if other != version
+             for devkit_split in splits.values() if name in scene_splits.get(devkit_split, ())]
+    return " and ".join(homes) or None
+
+
+def scenes_outside_the_splits(on_disk, scene_splits, version, max_sweeps):
+    """The message when no scene on disk is in `version`'s splits: the scenes, where they belong, the fixes."""
+    wanted = ", ".join(VERSION_SPLITS[version].values())
+    described = [f"{name} ({official_home(name, scene_splits, version) or 'in no official split'})"
+                 for name in on_disk]
+    homes = {official_home(n, scene_splits, version) for n in on_disk} - {None}
+    versions = sorted({h.split("'s ")[0] for h in homes})
+    relayout = (f"lay them out as {' or '.join(versions)} (tables in ROOT/VERSION/VERSION/*.json) and pass --version "
+                f"{versions[0]}, or " if versions else "")
+    return (f"none of the {len(on_disk)} scene(s) on disk is in {version}'s splits ({wanted}): "
+            f"{_names(described)}; {relayout}pass --split all to write every scene on disk to "
+            f"{info_file_name(max_sweeps, ALL_SPLIT)} for pre-training (it reads no labels)")
+
+
+def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_annos=True, verbose=True, log=print,
+                         split="official"):
+    """Write the info files; returns a summary dict (frames per split, skipped scenes and frames, sweep files).
+
+    split: "official" (the release's splits, one file each) or "all" (every scene on disk in one file,
+    nuscenes_infos_<S>sweeps_all.pkl, whatever the splits say). With "official", a dataset none of whose scenes on
+    disk is in the release's splits raises ValueError (naming them and the release they belong to) before anything
+    is written."""
     if version not in VERSION_SPLITS:
         raise ValueError(f"--version {version!r}: use one of {sorted(VERSION_SPLITS)}")
+    if split not in SPLIT_CHOICES:
+        raise ValueError(f"--split {split!r}: use one of {list(SPLIT_CHOICES)}")
     if max_sweeps < 1:
         raise ValueError(f"--max_sweeps {max_sweeps}: at least 1")
     devkit = _devkit()
@@ -189,19 +229,31 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
     nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
     scene_splits = create_splits_scenes()
     split_of_scene = {}
-    for split, devkit_split in VERSION_SPLITS[version].items():
+    for name_split, devkit_split in VERSION_SPLITS[version].items():
         for name in scene_splits[devkit_split]:
-            split_of_scene[name] = split
+            split_of_scene[name] = name_split
 
-    unavailable, scene_split = [], {}
+    unavailable, on_disk, outside, scene_split = [], [], [], {}
     for scene in nusc.scene:
         first = nusc.get("sample", scene["first_sample_token"])
         if not Path(nusc.get_sample_data_path(first["data"][LIDAR])).is_file():
             unavailable.append(scene["name"])
+            continue
+        on_disk.append(scene["name"])
+        if split == ALL_SPLIT:
+            scene_split[scene["token"]] = ALL_SPLIT
         elif scene["name"] in split_of_scene:
             scene_split[scene["token"]] = split_of_scene[scene["name"]]
+        else:
+            outside.append(scene["name"])
+    if not on_disk:
+        raise ValueError(f"none of the {len(unavailable)} scene(s) of {version} has its lidar files under {dataroot} "
+                         f"(e.g. {_names(unavailable, 3)}): expected samples/LIDAR_TOP/*.pcd.bin there")
+    if not scene_split:
+        raise ValueError(scenes_outside_the_splits(on_disk, scene_splits, version, max_sweeps))
     builder = InfoBuilder(nusc, dataroot, max_sweeps, devkit)
-    infos = {split: [] for split in VERSION_SPLITS[version]}
+    splits = [ALL_SPLIT] if split == ALL_SPLIT else list(VERSION_SPLITS[version])
+    infos = {name_split: [] for name_split in splits}
     missing_key_frames = 0
     samples = nusc.sample
     try:
@@ -209,26 +261,29 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
         samples = tqdm(samples, desc="nuScenes infos", unit="sample", disable=not verbose)
     except ImportError:
         pass
+    labelled = version != "v1.0-test"
     for sample in samples:
-        split = scene_split.get(sample["scene_token"])
-        if split is None:
+        sample_split = scene_split.get(sample["scene_token"])
+        if sample_split is None:
             continue
         if not Path(nusc.get_sample_data_path(sample["data"][LIDAR])).is_file():
             missing_key_frames += 1
             continue
-        infos[split].append(builder.sample_info(sample, with_annos=with_annos and split != "test"))
+        infos[sample_split].append(builder.sample_info(sample, with_annos=with_annos and labelled
+                                                       and sample_split != "test"))
 
     written = {}
-    for split, split_infos in infos.items():
-        path = dataroot / info_file_name(max_sweeps, split)
+    for name_split, split_infos in infos.items():
+        path = dataroot / info_file_name(max_sweeps, name_split)
         _dump(split_infos, path)
-        written[split] = str(path)
+        written[name_split] = str(path)
     sweep_paths = {s["lidar_path"] for split_infos in infos.values() for info in split_infos for s in info["sweeps"]
                    if s["transform_matrix"] is not None}
     missing_sweeps = sum(not (dataroot / p).is_file() for p in sweep_paths)
     summary = {"dataroot": str(dataroot), "version": version, "max_sweeps": max_sweeps,
                "frames": {split: len(v) for split, v in infos.items()}, "files": written,
-               "scenes_without_lidar": unavailable, "missing_key_frames": missing_key_frames,
+               "scenes_without_lidar": unavailable, "scenes_outside_the_splits": outside,
+               "missing_key_frames": missing_key_frames,
                "sweep_files": len(sweep_paths), "missing_sweep_files": missing_sweeps,
                "seconds": round(time.time() - start, 1)}
     if log is not None:
@@ -236,6 +291,9 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
         log(f"nuScenes {version}: {frames} frames -> {dataroot}")
         if unavailable:
             log(f"  {len(unavailable)} scene(s) skipped, their first lidar file is missing: {unavailable[:5]}")
+        if outside:
+            log(f"  {len(outside)} scene(s) on disk are in none of {version}'s splits and were left out: "
+                f"{_names(outside)}; --split all takes every scene on disk")
         if missing_key_frames:
             log(f"  {missing_key_frames} key frame(s) skipped, lidar file missing")
         if missing_sweeps:
