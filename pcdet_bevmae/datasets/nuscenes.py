@@ -78,8 +78,8 @@ class NuScenesDataset(PretrainDataset):
         interval = dataset_cfg.get("SAMPLED_INTERVAL", {}).get(self.mode, 1)
         self.infos = self.infos[::interval]
         if not self.infos:
-            raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}: its "
-                             "scenes are in none of that split; for pre-training build infos of every scene on disk "
+            raise ValueError(f"no frames in {list(dataset_cfg.INFO_PATH[self.mode])} under {self.data_root}: no scene "
+                             "on disk is in that split; for pre-training build infos of every scene on disk "
                              f"(`python tools/create_infos.py nuscenes --root {self.root_path} --version "
                              f"{self.version} --split all`) and add --set DATA_CONFIG.INFO_PATH.{self.mode} "
                              f"nuscenes_infos_{self.max_sweeps}sweeps_all.pkl")
