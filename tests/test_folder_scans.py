@@ -287,5 +287,6 @@ def test_a_folder_source_of_a_combined_dataset_takes_columns(tmp_path):
     validate_config(cfg)
     assert check_data(cfg.DATA_CONFIG)[0]["voxels"].shape[-1] == 3
     cfg.DATA_CONFIG.SOURCES = [EasyDict(DATASET="FolderDataset", DATA_PATH=str(data), COLUMNS="x,y,z,i,ring")]
-    with pytest.raises(DataError, match=r"SOURCES\[0\].DATA_PATH .*000000.npy has 4 channels, the config expects 5"):
+    with pytest.raises(DataError, match=r"SOURCES\[0\].DATA_PATH .*000000.npy has 4 channels, the config expects 5 .*"
+                                         r"with DATA_CONFIG.SOURCES\[0\].COLUMNS: \[x,y,z,i\]"):
         check_data(cfg.DATA_CONFIG)

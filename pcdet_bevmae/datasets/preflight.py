@@ -118,10 +118,11 @@ def scan_channels(path, expected, read_values=False):
     return likely, f"has {likely} channels ({floats} float32 values{also})"
 
 
-def suggest_columns(count, src):
-    """Column names for a `count`-column file: the config's own names, cut or extended."""
-    names = list(src[:count]) + [f"col{i}" for i in range(len(src), count)]
-    return ",".join(names)
+def suggest_columns(count, src, where="DATA_CONFIG"):
+    """How to name a `count`-column file's columns: the config's own names, cut or extended, as a `--set` (or, for a
+    source of a CombinedDataset, as the source's key)."""
+    names = ",".join(list(src[:count]) + [f"col{i}" for i in range(len(src), count)])
+    return f"--set {where}.COLUMNS {names}" if where == "DATA_CONFIG" else f"{where}.COLUMNS: [{names}]"
 
 
 def check_folder_channels(files, root, src, where="DATA_CONFIG"):
@@ -150,17 +151,16 @@ def check_folder_channels(files, root, src, where="DATA_CONFIG"):
     seen = ", ".join(f"{n} with {c}" if c >= 0 else f"{n} unusable" for c, n in sorted(counts.items()))
     layouts = [c for c in counts if c >= 0]
     if len(layouts) == 1:
-        raise DataError(f"{head}; name the files' {channels} columns with --set {where}.COLUMNS "
-              f"{suggest_columns(channels, src)}")
+        raise DataError(f"{head}; name the files' {channels} columns with {suggest_columns(channels, src, where)}")
     majority = max(layouts, key=lambda c: (counts[c], c == expected))
     if channels != majority:
         fix = (f"move {rel} and the other scans that are not {majority}-channel out of the folder (scans: "
                f"{seen} channels)")
         if majority != expected:
-            fix += f", then name the {majority} columns with --set {where}.COLUMNS {suggest_columns(majority, src)}"
+            fix += f", then name the {majority} columns with {suggest_columns(majority, src, where)}"
     else:
         fix = (f"the folder mixes layouts (scans: {seen} channels): keep one layout under DATA_PATH, then name its "
-               f"columns with --set {where}.COLUMNS {suggest_columns(majority, src)}")
+               f"columns with {suggest_columns(majority, src, where)}")
     raise DataError(f"{head}; {fix}")
 
 
