@@ -290,3 +290,29 @@ def test_a_folder_source_of_a_combined_dataset_takes_columns(tmp_path):
     with pytest.raises(DataError, match=r"SOURCES\[0\].DATA_PATH .*000000.npy has 4 channels, the config expects 5 .*"
                                          r"with DATA_CONFIG.SOURCES\[0\].COLUMNS: \[x,y,z,i\]"):
         check_data(cfg.DATA_CONFIG)
+
+
+def test_the_generic_four_column_config_fits_the_encoder_and_trains(tmp_path):
+    """cfgs/folder/bevmae_pretrain.yaml: +-75.2 m, z -5..3, 0.1 x 0.1 x 0.2 m -> 1504 x 1504 x 40 voxels (by hand:
+    150.4 / 0.1, 8 / 0.2), 188 x 188 BEV cells of 0.8 m; one epoch at that geometry on 4-column scans."""
+    from pcdet_bevmae.transfer import grid_of
+
+    cfg = validate_config(cfg_from_yaml_file(REPO / "cfgs" / "folder" / "bevmae_pretrain.yaml"))
+    data = cfg.DATA_CONFIG
+    _, voxel, grid = grid_of(data)
+    assert list(map(int, grid)) == [1504, 1504, 40] and all(int(g) % 8 == 0 for g in grid[:2])
+    np.testing.assert_allclose(voxel, [0.1, 0.1, 0.2])
+    assert list(data.COLUMNS) == ["x", "y", "z", "intensity"]
+    assert list(data.POINT_FEATURE_ENCODING.used_feature_list) == ["x", "y", "z", "intensity"]
+    masking = next(s for s in data.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    assert list(masking.CELL_SIZE) == [0.8, 0.8]
+
+    scans = write_scans(tmp_path / "scans", columns=4, count=2)
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "tools" / "train.py"), "--cfg_file", str(REPO / "cfgs" / "folder" /
+           "bevmae_pretrain.yaml"), "--workers", "0", "--epochs", "1", "--batch_size", "1", "--output_dir", str(out),
+           "--no_progress", "--set", "DATA_CONFIG.DATA_PATH", str(scans)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
+                          env=dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert "mean loss" in proc.stdout and (out / "ckpt" / "checkpoint_epoch_1.pth").is_file()
