@@ -221,6 +221,9 @@ def apply_columns(data_cfg, where="DATA_CONFIG"):
     if columns is None:
         return []
     dataset = data_cfg.get("DATASET")
+    if dataset == "CombinedDataset":
+        raise ConfigError(f"{where}.COLUMNS: a CombinedDataset's sources read their own files; give COLUMNS to the "
+                          f"folder source ({where}.SOURCES[i].COLUMNS) instead")
     if dataset not in COLUMNS_DATASETS:
         raise ConfigError(f"{where}.COLUMNS is for folders of scans (DATASET FolderDataset); {dataset} files have "
                           f"fixed columns: remove COLUMNS, or add --set {where}.DATASET FolderDataset")

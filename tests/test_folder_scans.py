@@ -224,6 +224,10 @@ def test_columns_only_for_folders_and_only_known_keys_can_be_added():
         apply_columns(cfg.DATA_CONFIG)
     with pytest.raises(ConfigError, match="no such key"):
         cfg_from_list(["DATA_CONFIG.COLUMN", "x,y,z"], cfg)
+    combined = cfg_from_yaml_file(REPO / "cfgs" / "combined" / "bevmae_pretrain_waymo_nuscenes.yaml")
+    cfg_from_list(["DATA_CONFIG.COLUMNS", "x,y,z,intensity"], combined)
+    with pytest.raises(ConfigError, match=r"give COLUMNS to the folder source \(DATA_CONFIG.SOURCES\[i\].COLUMNS\)"):
+        validate_config(combined)
 
 
 def test_columns_in_another_order_pick_the_right_values(tmp_path):
