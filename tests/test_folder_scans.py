@@ -320,3 +320,11 @@ def test_the_generic_four_column_config_fits_the_encoder_and_trains(tmp_path):
                           env=dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1"))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "mean loss" in proc.stdout and (out / "ckpt" / "checkpoint_epoch_1.pth").is_file()
+
+
+def test_a_bin_that_fits_several_other_counts_is_named_by_its_values(tmp_path):
+    """3004 rows x 5 = 15020 values: 4 or 5 columns by size (not the 6 expected); the ordered values say 5."""
+    hand_scan(0, 5, n=3004).tofile(tmp_path / "five.bin")
+    assert scan_channels(tmp_path / "five.bin", 6, resolve=True) == (
+        5, "has 5 channels (15020 float32 values; they also divide into 4 columns)")
+    assert scan_channels(tmp_path / "five.bin", 6, resolve=False)[0] == 4  # by size alone: 4 before 5

@@ -47,43 +47,57 @@ def npy_shape(path):
         return None
 
 
-def bin_layout_from_values(path, expected, rows=CONTENT_ROWS):
-    """(count, ratio) when a `.bin` file's first values read as `count` columns rather than `expected`, else
-    (None, None).
+def row_steps(path, counts, rows=CONTENT_ROWS):
+    """{count: median step between consecutive rows' x, y, z} of a `.bin` file's first values read as `count`
+    columns (None where fewer than 16 rows).
 
     A lidar driver writes points in firing order, so read with the right column count consecutive points lie
-    centimetres apart, and with a wrong one each row's x, y, z come from different columns (metres apart). The
-    median step between consecutive rows' x, y, z is compared across counts: another count (not a multiple of
-    `expected`) must give steps CONTENT_RATIO times shorter. Scans stored in no particular order give no verdict.
-    """
-    values = np.fromfile(path, dtype=np.float32, count=rows * BIN_CANDIDATES[-1]).astype(np.float64)
-
-    def step(count):
+    centimetres apart, and with a wrong one each row's x, y, z come from different columns (metres apart)."""
+    values = np.fromfile(path, dtype=np.float32, count=rows * max(counts)).astype(np.float64)
+    steps = {}
+    for count in counts:
         table = values[:len(values) // count * count].reshape(-1, count)[:rows, :3]
-        if len(table) < 16:
-            return None
-        d = np.abs(np.diff(table, axis=0)).sum(axis=1)
+        d = np.abs(np.diff(table, axis=0)).sum(axis=1) if len(table) >= 16 else np.zeros(0)
         d = d[np.isfinite(d)]
-        return float(np.median(d)) if len(d) else None
+        steps[count] = float(np.median(d)) if len(d) else None
+    return steps
 
-    own = step(expected)
+
+def bin_layout_from_values(path, expected, rows=CONTENT_ROWS):
+    """(count, ratio) when a `.bin` file's first values read as `count` columns rather than `expected`, else
+    (None, None): another count (not a multiple of `expected`) must give CONTENT_RATIO times shorter steps between
+    consecutive points (`row_steps`). Scans stored in no particular order give no verdict."""
+    others = [c for c in BIN_CANDIDATES if c != expected and c % expected]
+    steps = row_steps(path, [expected] + others, rows)
+    own = steps[expected]
     if not own:
         return None, None
-    for count in BIN_CANDIDATES:
-        if count == expected or count % expected == 0:
-            continue
-        other = step(count)
-        if other is not None and other * CONTENT_RATIO < own:
-            return count, own / max(other, 1e-12)
+    for count in others:
+        if steps[count] is not None and steps[count] * CONTENT_RATIO < own:
+            return count, own / max(steps[count], 1e-12)
     return None, None
 
 
-def scan_channels(path, expected, read_values=False):
+def likely_count(path, fits, read_values):
+    """The likeliest column count of a `.bin` file among the counts its size fits: multiples of another fit left
+    out, then the one its values clearly prefer (when read), else 4, else the smallest."""
+    basic = [c for c in fits if not any(c != d and c % d == 0 for d in fits)]
+    if len(basic) > 1 and read_values:
+        steps = row_steps(path, basic)
+        if all(v is not None for v in steps.values()):
+            best = min(steps, key=steps.get)
+            if all(steps[best] * CONTENT_RATIO < v for c, v in steps.items() if c != best):
+                return best
+    return 4 if 4 in basic else basic[0]
+
+
+def scan_channels(path, expected, read_values=False, resolve=None):
     """(channels, note) of one scan against `expected` columns.
 
     channels: the file's column count (`.npy`); for a `.bin`, `expected` when its size fits it (and, with
-    read_values, its first values do not read better as another count), else the likeliest other count; None for a
-    damaged file (left to training). note: a description of a mismatch.
+    read_values, its first values do not read better as another count), else the likeliest other count (with
+    `resolve`, default read_values, chosen by its values among several); None for a damaged file (left to
+    training). note: a description of a mismatch.
     """
     path = Path(path)
     if path.suffix == ".npy":
@@ -112,7 +126,7 @@ def scan_channels(path, expected, read_values=False):
     if not fits:
         return -1, (f"holds {floats} float32 values, which divide into no column count from {BIN_CANDIDATES[0]} to "
                     f"{BIN_CANDIDATES[-1]}")
-    likely = 4 if 4 in fits else fits[0]
+    likely = likely_count(path, fits, read_values if resolve is None else resolve)
     others = [str(c) for c in fits if c != likely]
     also = f"; they also divide into {' or '.join(others)} columns" if others else ""
     return likely, f"has {likely} channels ({floats} float32 values{also})"
@@ -132,10 +146,12 @@ def check_folder_channels(files, root, src, where="DATA_CONFIG"):
     bins = [i for i, path in enumerate(files) if Path(path).suffix == ".bin"]
     spread = np.linspace(0, len(bins) - 1, min(CONTENT_CHECKS, len(bins))).round().astype(int) if bins else []
     to_read = {bins[k] for k in spread}
+    misfits_to_read = CONTENT_CHECKS
     for i, path in enumerate(files):
-        channels, note = scan_channels(path, expected, read_values=i in to_read)
+        channels, note = scan_channels(path, expected, read_values=i in to_read, resolve=misfits_to_read > 0)
         if channels is None:
             continue
+        misfits_to_read -= note is not None
         if Path(path).suffix == ".bin" and note is None and i not in to_read:
             continue  # its size fits, its values unread: no evidence either way for the folder's layout
         counts[channels] += 1
