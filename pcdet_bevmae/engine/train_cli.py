@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
-from ..schema import fill_amp_defaults, validate_config
+from ..schema import validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from ..models.amp import amp_settings, keep_input_layer_fp32
@@ -120,8 +120,6 @@ def main(argv=None):
     args, unknown = parser.parse_known_args(argv)
     try:
         cfg = cfg_from_yaml_file(args.cfg_file)
-        if cfg.MODEL.NAME in ("BEVMAE", "VoxelMAE"):
-            fill_amp_defaults(cfg)
         if args.set_cfgs:
             cfg_from_list(args.set_cfgs, cfg)
         if cfg.MODEL.NAME not in ("BEVMAE", "VoxelMAE"):
@@ -129,6 +127,8 @@ def main(argv=None):
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         validate_config(cfg)
+        from ..datasets.preflight import check_data  # the data against the config, before anything is written
+        check_data(cfg.DATA_CONFIG, root_dir=project_root(args.cfg_file), class_names=cfg.CLASS_NAMES)
     except ConfigError as err:
         raise SystemExit(f"config error in {args.cfg_file}: {err}")
 
