@@ -46,13 +46,6 @@ def _without_base_keys(node):
     return node
 
 
-def _nested_base(rel):
-    """Whether the config's _BASE_CONFIG_ has a _BASE_CONFIG_ of its own (OpenPCDet resolves one level only)."""
-    raw = yaml.safe_load((REPO / rel).read_text())
-    base = raw.get("_BASE_CONFIG_")
-    return base is not None and "_BASE_CONFIG_" in (REPO / base).read_text()
-
-
 # --------------------------------------------------------------------------------------------- configs
 
 
@@ -60,11 +53,7 @@ def test_every_pretraining_config_is_found():
     assert len(PRETRAIN_CFGS) >= 7 and "cfgs/waymo/bevmae_pretrain.yaml" in PRETRAIN_CFGS
 
 
-@pytest.mark.parametrize("rel", [
-    pytest.param(rel, marks=pytest.mark.xfail(
-        strict=True, reason="OpenPCDet's merge_new_config does not resolve the _BASE_CONFIG_ of a base config: "
-                            "the ablation configs lose cfgs/dataset_configs/waymo_dataset.yaml there"))
-    if _nested_base(rel) else rel for rel in PRETRAIN_CFGS])
+@pytest.mark.parametrize("rel", PRETRAIN_CFGS)
 def test_openpcdet_config_loader_reads_the_shipped_config(rel):
     """OpenPCDet's cfg_from_yaml_file (from the repo root, as the README says) gives the config our loader gives,
     and OpenPCDet builds the network it names."""

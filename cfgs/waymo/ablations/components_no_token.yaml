@@ -5,3 +5,8 @@ _BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
 MODEL:
     VFE:
         POINT_TOKEN: False
+
+# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
+# the same config as this project's loader.
+DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml

@@ -8,3 +8,8 @@ MODEL:
         WINDOW_SIZE: 8
         NUM_HEADS: 8
         MLP_RATIO: 4.0
+
+# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
+# the same config as this project's loader.
+DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml

@@ -2,9 +2,12 @@
 # MASK_RATIO: 0.6 of each sample's non-empty BEV cells.
 _BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
 
+# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
+# the same config as this project's loader.
 # DATA_PROCESSOR is a list, and lists replace the base's wholesale: the steps of cfgs/dataset_configs/
 # waymo_dataset.yaml are restated, only the masking step differs.
 DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml
     DATA_PROCESSOR:
         - NAME: mask_points_and_boxes_outside_range
           REMOVE_OUTSIDE_BOXES: True
