@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pcdet_bevmae.demo.scene import write_folder
+from test_models import ListDataset
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
@@ -102,16 +103,41 @@ def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, scans):
     assert "--batch_size 3 is the total over 2 ranks and must be divisible by it" in log
 
 
-def test_a_loader_that_fails_stops_the_run_in_one_line(tmp_path, scans):
-    """Every scan unusable (all points NaN): the dataset gives up after its replacements; the run stops with one
-    error line naming the cause, no traceback, and no checkpoint."""
-    for path in scans.iterdir():
-        np.full(5 * 1000, np.nan, dtype=np.float32).tofile(path)
-    for workers in ("0", "1"):                                   # in this process, and in a worker
-        cmd = folder_cmd(tmp_path / "run", scans)
-        cmd[cmd.index("--workers") + 1] = workers
-        log = run(cmd, expect_ok=False)
-        assert re.search(r"training stopped: epoch 0 iteration 0: the data loader failed on rank\(s\) \[0\]: "
-                         r"RuntimeError: 21 bad samples in a row", log), log[-3000:]
-        assert "Traceback" not in log
-        assert not list((tmp_path / "run" / "ckpt").glob("*.pth"))
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_loader_that_fails_stops_training_with_one_line(workers, tmp_path):
+    """A dataset error that is not a bad scan (here: raised by the reader of sample 1), in this process or in a
+    worker: training stops at that iteration with one line naming the rank and the error, and no checkpoint."""
+    import logging
+
+    import torch
+
+    from conftest import make_tiny_cfg
+    from pcdet_bevmae.datasets import EpochDistributedSampler
+    from pcdet_bevmae.datasets.dataset import collate_batch
+    from pcdet_bevmae.engine.optimization import build_optimizer, build_scheduler
+    from pcdet_bevmae.engine.trainer import TrainingError, train_model
+    from test_models import build_model, random_scans
+
+    cfg = make_tiny_cfg()
+    dataset = FailingReader(cfg, random_scans(3, seed=2))
+    sampler = EpochDistributedSampler(dataset, num_replicas=1, rank=0, shuffle=False)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=collate_batch,
+                                         num_workers=workers)
+    model = build_model(cfg, dataset)
+    optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    scheduler, _ = build_scheduler(optimizer, len(loader), 1, -1, cfg.OPTIMIZATION)
+    with pytest.raises(TrainingError) as err:
+        train_model(model, optimizer, loader, sampler, scheduler, cfg.OPTIMIZATION, "cpu", 0, 1, 0, 0, None,
+                    tmp_path, logging.getLogger("test"), show_bar=False)
+    assert str(err.value) == ("epoch 0 iteration 1: the data loader failed on rank(s) [0]: "
+                              "OSError: reader lost its connection at sample 1")
+    assert int(model.global_step) == 1 and not list(tmp_path.glob("*.pth"))
+
+
+class FailingReader(ListDataset):
+    """Hand-made scans whose reader fails at sample 1 with an error that is not a bad scan."""
+
+    def get_sample(self, index):
+        if index == 1:
+            raise OSError("reader lost its connection at sample 1")
+        return super().get_sample(index)
