@@ -1,5 +1,7 @@
 """The spconv CPU patch: strided sparse convs agree with a dense conv3d (forward and backward) with several
 threads, repeat exactly, and biased convs run in eval mode."""
+import types
+
 import numpy as np
 import pytest
 import spconv.pytorch as spconv
@@ -61,3 +63,39 @@ def test_biased_conv_runs_in_eval_mode():
     assert torch.allclose(train_out, eval_out)
     no_bias = train_out - conv.bias.detach()
     assert not torch.allclose(no_bias, eval_out)
+
+
+def test_conv_stack_repeats_bit_for_bit_with_two_threads():
+    """Submanifold, strided and inverse convs, forward and backward, with 2 threads: every output and gradient
+    identical call to call (spconv's CPU scatter-add raced with more than one thread; the patch serialises it)."""
+    from spconv.pytorch import ops
+
+    assert isinstance(ops.SpconvOps.scatter_add_cpu, types.FunctionType)   # the wrapper, not the raw builtin
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        torch.manual_seed(0)
+        shape = [41, 256, 256]
+        rng = np.random.default_rng(1)
+        sites = np.unique(np.c_[rng.integers(0, 41, 30000), rng.integers(0, 256, 30000),
+                                rng.integers(0, 256, 30000)], axis=0)
+        coords = torch.from_numpy(np.c_[np.zeros(len(sites)), sites].astype(np.int32))
+        feats = torch.randn(len(coords), 16)
+        net = spconv.SparseSequential(
+            spconv.SubMConv3d(16, 16, 3, padding=1, bias=False, indice_key="s1"),
+            spconv.SparseConv3d(16, 32, 3, stride=2, padding=1, bias=False, indice_key="d1"),
+            spconv.SubMConv3d(32, 32, 3, padding=1, bias=False, indice_key="s2"),
+            spconv.SparseInverseConv3d(32, 16, 3, indice_key="d1", bias=False))
+
+        def run():
+            net.zero_grad()
+            f = feats.clone().requires_grad_(True)
+            out = net(spconv.SparseConvTensor(f, coords, shape, 1))
+            (out.features ** 2).sum().backward()
+            return [out.features.detach(), f.grad] + [p.grad.clone() for p in net.parameters()]
+
+        first = run()
+        for _ in range(4):
+            assert all(torch.equal(a, b) for a, b in zip(first, run()))
+    finally:
+        torch.set_num_threads(before)

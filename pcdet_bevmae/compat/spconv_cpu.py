@@ -4,11 +4,12 @@ Three problems of spconv's CPU build, each patched here, once, on import of the 
 
 1. Backward ops ask torch for the current CUDA stream, which raises when no driver is present. The CPU kernels
    ignore the stream handle, so without CUDA they are handed 0.
-2. Index generation for strided (non-submanifold) convolutions races when more than one OpenMP thread runs:
-   forward outputs and gradients then change from call to call. spconv's ops run single-threaded on CPU
-   tensors (their GEMMs included); torch's thread count is restored afterwards. The CPU gather / scatter
-   kernels also read tensors as contiguous memory, so a transposed gradient arriving in a backward pass gave
-   wrong results: tensor arguments are made contiguous first.
+2. The CPU scatter-add kernel of the gather-GEMM-scatter convolution (`SpconvOps.scatter_add_cpu`, used by the
+   forward and the backward of every conv) races when more than one OpenMP thread runs: outputs and gradients
+   then changed from call to call (index generation and gather do not race; each was checked alone). That one
+   kernel runs single-threaded, torch's thread count restored afterwards; the GEMMs between keep all threads.
+   The CPU gather / scatter kernels also read tensors as contiguous memory, so a transposed gradient arriving
+   in a backward pass gave wrong results: the ops' tensor arguments are made contiguous first.
 3. In eval mode a conv with a bias passes the bias to a fused kernel that only exists on CUDA
    ("cpu don't support act and bias"). On CPU tensors the bias is added after the conv, as in training.
 4. Under autocast spconv's autograd functions cast their inputs to fp16 and run outside autocast, but only for
@@ -41,13 +42,18 @@ def _contiguous(value):
     return value.contiguous() if isinstance(value, torch.Tensor) else value
 
 
-def _single_threaded_on_cpu(fn):
+def _contiguous_on_cpu(fn):
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         if not _on_cpu(args, kwargs):
             return fn(*args, **kwargs)
-        args = tuple(_contiguous(a) for a in args)
-        kwargs = {k: _contiguous(v) for k, v in kwargs.items()}
+        return fn(*map(_contiguous, args), **{k: _contiguous(v) for k, v in kwargs.items()})
+    return wrapper
+
+
+def _single_threaded(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
         threads = torch.get_num_threads()
         if threads == 1:
             return fn(*args, **kwargs)
@@ -57,6 +63,17 @@ def _single_threaded_on_cpu(fn):
         finally:
             torch.set_num_threads(threads)
     return wrapper
+
+
+class _SerialScatterOps:
+    """spconv's SpconvOps as `spconv.pytorch.ops` sees it, with the racing CPU scatter-add made single-threaded."""
+
+    def __init__(self, ops_class):
+        self._ops = ops_class
+        self.scatter_add_cpu = _single_threaded(ops_class.scatter_add_cpu)
+
+    def __getattr__(self, name):
+        return getattr(self._ops, name)
 
 
 def _cpu_autocast_forward(forward):
@@ -96,7 +113,9 @@ def _patch_threads(ops):
     for name in dir(ops):
         fn = getattr(ops, name)
         if callable(fn) and getattr(fn, "__module__", None) == ops.__name__ and not isinstance(fn, type):
-            setattr(ops, name, _single_threaded_on_cpu(fn))
+            setattr(ops, name, _contiguous_on_cpu(fn))
+    if hasattr(ops, "SpconvOps"):
+        ops.SpconvOps = _SerialScatterOps(ops.SpconvOps)
 
 
 def _patch_eval_bias(conv_module):
