@@ -190,8 +190,8 @@ def child_official(args, frames, device):
     np.random.seed(0)
     torch.manual_seed(0)
     result = run_steps(step, batched(frames, args.batch_size), args.warmup, args.steps, device)
-    stubbed = sorted({".".join(name.split(".")[:3]) if name.startswith("pcdet.ops.") else name.split(".")[0]
-                      for f in finders for name in f.made} - {"pcdet.ops"})
+    stubbed = sorted({".".join(name.split(".")[:3]) if name.startswith("pcdet.") else name.split(".")[0]
+                      for f in finders for name in f.made if name != "pcdet.ops"})
     result.update(stubbed=stubbed, shims=shims, geometry_changed=changed, losses=losses)
     return result
 
@@ -433,7 +433,7 @@ def report(args, results, frames_dir, notes):
     print(f"official_compare: device {args.device}; threads {args.threads} (torch reports "
           f"{first.get('torch_threads', '?')}); batch {args.batch_size}; {args.steps} timed steps after "
           f"{args.warmup} warm-up per process; {args.rounds} processes per implementation, interleaved; "
-          f"frames {frames_dir} ({first.get('points_per_frame', 0):.0f} points, "
+          f"frames {frames_dir if args.points else 'generated (demo.scene.write_folder, seed 0)'} ({first.get('points_per_frame', 0):.0f} points, "
           f"{results['encoder'][0]['voxels_per_frame'] if results.get('encoder') else 0:.0f} voxels per frame); "
           f"memory = {mem}")
     for note in notes:

@@ -161,7 +161,9 @@ def test_harness_runs_a_fake_official_checkout(frames, tmp_path):
     assert all(value != "n/a" and float(value) > 0 for value in numbers), numbers
     assert rows["official"][3] == "1"
     stubbed = next(line for line in out.splitlines() if line.startswith("official: stubbed modules:"))
-    assert "pcdet.ops.iou3d_nms" in stubbed and "not_installed_module_for_official_compare" in stubbed
+    names = stubbed.split(":", 1)[1].replace(",", " ").split()
+    assert "pcdet.ops.iou3d_nms" in names and "not_installed_module_for_official_compare" in names
+    assert "pcdet" not in names and "pcdet.ops" not in names
     assert "backbone_3d.unshuffle: PixelUnshuffle on a 4-D view" in out
     assert "POINT_CLOUD_RANGE [-50.0, -50.0, -2, 50.0, 50.0, 4] -> [-75.2" in out
 
