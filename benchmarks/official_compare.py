@@ -11,7 +11,8 @@ the same thread count:
 - official: the fork's own pre-training model (`BEV_MAE` with `BEV_MAE_res`), built from its own config
   (`tools/cfgs/waymo_models/bevmae_waymo_voxel_20ep.yaml`), its own data processing (point feature encoding,
   shuffle, voxelization plus the 0.8 m BEV target voxelization, its collate), its own optimizer
-  (`tools/train_utils/optimization`, adam_onecycle);
+  (`tools/train_utils/optimization`, adam_onecycle); its config has no range-mask step (the voxelizer drops
+  out-of-range points), and its mask draw and shuffle use the global numpy / torch generators, seeded once;
 - ours: this project's model from `--cfg_file` (default `cfgs/waymo/bevmae_pretrain.yaml`), with its data
   processing (encoding, range mask, shuffle, voxelization, BEV-MAE masking and targets) and optimizer;
 - encoder: the stock encoder of that config (VoxelResBackBone8x after the VFE) on the same voxels, nothing masked,
