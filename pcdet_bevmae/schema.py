@@ -29,8 +29,10 @@ MODEL (NAME: BEVMAE):
     DECODER.TYPE: conv3x3         conv3x3 (3x3 conv + BN + ReLU) | resblock (two 3x3 convs + BN, residual) |
                                   transformer (windowed multi-head self-attention + MLP)
     DECODER.NUM_PRED_POINTS: 20   points predicted per masked cell
-    DECODER.SPARSE: False         conv3x3 only: compute the conv and its BatchNorm on the cells next to non-empty
-                                  cells only (same values and statistics as the dense conv, less work)
+    DECODER.SPARSE: auto          conv3x3: compute the conv and its BatchNorm on the cells next to non-empty cells
+                                  only (same values, statistics and gradients as the dense conv, less work):
+                                  True | False | auto (sparse on CPU, where it measures faster; dense on CUDA
+                                  until benchmarks/gpu.sh has measured both); other decoder types: dense
     DECODER.WINDOW_SIZE: 8        transformer: cells per side of an attention window
     DECODER.NUM_HEADS: 8          transformer: attention heads; must divide NUM_BEV_FEATURES
     DECODER.MLP_RATIO: 4.0        transformer: MLP hidden width / NUM_BEV_FEATURES
@@ -64,8 +66,8 @@ MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "BEV_STRIDE": 8, "COORD_TARGET": "normali
                     "DENSITY_TARGET": "occupied_volume"}
 MASKING_KEYS = set(MASKING_DEFAULTS) | {"NAME", "CELL_SIZE"}
 VFE_KEYS = {"NAME", "POINT_TOKEN", "TOKEN_DIM"}
-DECODER_DEFAULTS = {"NAME": "BEVMAEDecoder", "TYPE": "conv3x3", "NUM_PRED_POINTS": 20}
-DECODER_KEYS = set(DECODER_DEFAULTS) | {"SPARSE", "WINDOW_SIZE", "NUM_HEADS", "MLP_RATIO"}
+DECODER_DEFAULTS = {"NAME": "BEVMAEDecoder", "TYPE": "conv3x3", "NUM_PRED_POINTS": 20, "SPARSE": "auto"}
+DECODER_KEYS = set(DECODER_DEFAULTS) | {"WINDOW_SIZE", "NUM_HEADS", "MLP_RATIO"}
 TRANSFORMER_DEFAULTS = {"WINDOW_SIZE": 8, "NUM_HEADS": 8, "MLP_RATIO": 4.0}
 VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
 VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
@@ -179,12 +181,11 @@ def _check_bev_decoder(decoder, num_bev_features):
     if decoder.TYPE not in DECODER_TYPES:
         raise ConfigError(f"MODEL.DECODER.TYPE = {decoder.TYPE!r}: use one of {list(DECODER_TYPES)}")
     _positive_int("MODEL.DECODER.NUM_PRED_POINTS", decoder.NUM_PRED_POINTS, "20")
-    if "SPARSE" in decoder:
-        if not isinstance(decoder.SPARSE, bool):
-            raise ConfigError(f"MODEL.DECODER.SPARSE = {decoder.SPARSE!r}: True or False")
-        if decoder.SPARSE and decoder.TYPE != "conv3x3":
-            raise ConfigError(f"MODEL.DECODER.SPARSE: True applies to TYPE conv3x3 only (TYPE is {decoder.TYPE!r}); "
-                              "set SPARSE: False")
+    if not (isinstance(decoder.SPARSE, bool) or decoder.SPARSE == "auto"):
+        raise ConfigError(f"MODEL.DECODER.SPARSE = {decoder.SPARSE!r}: True, False or auto")
+    if decoder.SPARSE is True and decoder.TYPE != "conv3x3":
+        raise ConfigError(f"MODEL.DECODER.SPARSE: True applies to TYPE conv3x3 only (TYPE is {decoder.TYPE!r}); "
+                          "set SPARSE: auto or False")
     if decoder.TYPE == "transformer":
         for key, default in TRANSFORMER_DEFAULTS.items():
             decoder.setdefault(key, default)
@@ -343,8 +344,8 @@ def _validate_voxel_mae(cfg, masking):
         raise ConfigError("MODEL.VFE: VoxelMAE removes masked voxels from the input, so a point token would never be "
                           "used; set VFE.NAME: MeanVFE (or POINT_TOKEN: False)")
     decoder = model_cfg.setdefault("DECODER", {})
-    # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it switched off.
-    if decoder.get("SPARSE", False):
+    # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it (auto or off).
+    if decoder.get("SPARSE", False) is True:
         raise ConfigError("MODEL.DECODER.SPARSE: only the BEV conv3x3 decoder has a sparse form; set it False for "
                           "VoxelMAE")
     decoder.pop("SPARSE", None)

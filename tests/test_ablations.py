@@ -333,6 +333,30 @@ def test_sparse_conv3x3_equals_the_dense_conv_bn_and_gradients():
     assert int(dense.blocks[1].num_batches_tracked) == 1
 
 
+@pytest.mark.parametrize("decoder_type,sparse,cpu,cuda", [
+    ("conv3x3", "auto", True, False),       # the default: sparse where it measures faster (CPU), dense on CUDA
+    ("conv3x3", True, True, True),
+    ("conv3x3", False, False, False),
+    ("resblock", "auto", False, False),     # only conv3x3 has a sparse form
+    ("transformer", "auto", False, False),
+])
+def test_sparse_auto_picks_the_form_by_device(decoder_type, sparse, cpu, cuda):
+    cfg = make_tiny_cfg()
+    cfg.MODEL.DECODER.update(TYPE=decoder_type, SPARSE=sparse)
+    validate_config(cfg)
+    dec = BEVMAEDecoder(cfg.MODEL.DECODER, input_channels=16)
+    assert dec.reads_encoded_tensor("cpu") is cpu and dec.reads_encoded_tensor("cuda:0") is cuda
+
+
+def test_the_shipped_default_is_auto_and_runs_sparse_on_cpu(one_thread):
+    cfg = make_tiny_cfg()
+    assert validate_config(cfg).MODEL.DECODER.SPARSE == "auto"
+    ds = ListDataset(cfg, random_scans(2, seed=3), training=True)
+    seen = dict(batch_of(ds, [0, 1]))
+    build_model(cfg, ds).train()(seen)
+    assert "spatial_features" not in seen and "encoded_spconv_tensor" in seen
+
+
 def test_sparse_conv3x3_model_step_equals_dense(one_thread):
     """The whole network on the tiny config: same loss and same encoder gradients with SPARSE on and off."""
     cfg = make_tiny_cfg(ratio=0.5)

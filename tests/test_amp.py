@@ -30,7 +30,7 @@ from test_models import ListDataset, batch_of, build_model, random_scans
 LOSS_RTOL = 0.01
 STEPS = 10         # at most; a variant stops after two optimizer steps
 VARIANTS = {
-    "conv3x3": {},
+    "conv3x3": {"SPARSE": False},
     "conv3x3_sparse": {"SPARSE": True},
     "resblock": {"TYPE": "resblock"},
     "transformer": {"TYPE": "transformer"},
@@ -164,6 +164,7 @@ def test_sparse_decoder_equals_dense_under_autocast(one_thread):
     """The support conv runs its GEMMs in the autocast dtype as nn.Conv2d does, its BatchNorm in fp32: under
     fp16 autocast the SPARSE loss stays within fp16 rounding of the dense one."""
     cfg = make_tiny_cfg()
+    cfg.MODEL.DECODER.SPARSE = False
     dataset = ListDataset(cfg, random_scans(2, seed=4))
     dense = build_model(cfg, dataset)
     cfg_sparse = make_tiny_cfg()

@@ -30,7 +30,7 @@ class FloatDtypeRecorder(TorchFunctionMode):
 
 
 VARIANTS = {
-    "conv3x3": {},
+    "conv3x3": {"SPARSE": False},
     "conv3x3_sparse": {"SPARSE": True},
     "resblock": {"TYPE": "resblock"},
     "transformer": {"TYPE": "transformer"},

@@ -324,6 +324,7 @@ def test_decoder_reads_the_masked_cells_of_the_bev_map(tiny_cfg, one_thread):
     masking's cell grid and each masked cell's predictions come from that cell's decoded feature."""
     pcr = [0.0, 0.0, -2.0, 6.5, 4.8, 4.0]
     cfg = tiny_cfg(pcr=pcr, ratio=0.5)
+    cfg.MODEL.DECODER.SPARSE = False      # the dense map; the sparse form is checked against it in test_ablations
     rng = np.random.default_rng(8)
     scans = []
     for _ in range(2):

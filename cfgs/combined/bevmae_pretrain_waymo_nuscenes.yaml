@@ -74,7 +74,7 @@ MODEL:
         NAME: BEVMAEDecoder
         TYPE: conv3x3
         NUM_PRED_POINTS: 20
-        SPARSE: False
+        SPARSE: auto
 
     LOSS:
         W_COORD: 1.0

@@ -82,7 +82,7 @@ class BEVMAE(nn.Module):
 
     def forward(self, batch_dict):
         # A decoder that reads the encoder's sparse output itself (DECODER.SPARSE) needs no dense BEV map.
-        skip_bev = getattr(self.bevmae_decoder, "reads_encoded_tensor", False)
+        skip_bev = self.bevmae_decoder.reads_encoded_tensor(batch_dict["voxels"].device)
         for module in self.module_list:
             if skip_bev and module is self.map_to_bev_module:
                 continue

@@ -2,10 +2,12 @@
 
 `MODEL.DECODER.TYPE` picks the block run on the BEV map (method.md §3, the paper's decoder table):
 
-- `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE: True` the same conv and the
-  same BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`),
-  from the encoder's sparse output directly (the dense BEV map is then not built); outputs, statistics and the
-  gradients of the parameters and the encoder equal the dense version's.
+- `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE` the same conv and the same
+  BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`), from
+  the encoder's sparse output directly (the dense BEV map is then not built); outputs, statistics and the
+  gradients of the parameters and the encoder equal the dense version's. `SPARSE: auto` (the default) takes
+  the sparse form where it measures faster: on CPU (`benchmarks/step_overhead.py`); on CUDA the dense conv
+  (cuDNN) until `benchmarks/gpu.sh` has measured both.
 - `resblock`: a ResNet basic block: conv3x3-BN-ReLU-conv3x3-BN, plus the input, then ReLU.
 - `transformer`: one pre-norm transformer block (multi-head self-attention, then an MLP, each with a residual)
   over non-overlapping `WINDOW_SIZE` x `WINDOW_SIZE` windows of BEV cells, with a learnable position embedding
@@ -242,7 +244,7 @@ class BEVMAEDecoder(nn.Module):
         self.model_cfg = model_cfg
         self.num_pred_points = model_cfg.get("NUM_PRED_POINTS", 20)
         self.decoder_type = model_cfg.get("TYPE", "conv3x3")
-        self.sparse = bool(model_cfg.get("SPARSE", False))
+        self.sparse = model_cfg.get("SPARSE", "auto")
         if self.decoder_type == "conv3x3":
             self.blocks = nn.Sequential(
                 nn.Conv2d(input_channels, input_channels, 3, padding=1, bias=False),
@@ -257,23 +259,24 @@ class BEVMAEDecoder(nn.Module):
                                                  mlp_ratio=float(model_cfg.get("MLP_RATIO", 4.0)))
         else:
             raise ValueError(f"MODEL.DECODER.TYPE {self.decoder_type!r}: use one of {list(DECODER_TYPES)}")
-        if self.sparse and self.decoder_type != "conv3x3":
+        if self.sparse is True and self.decoder_type != "conv3x3":
             raise ValueError("MODEL.DECODER.SPARSE applies to TYPE conv3x3 only")
         if not (predict_coords or predict_density):
             raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
         self.density_head = nn.Linear(input_channels, 1) if predict_density else None
 
-    @property
-    def reads_encoded_tensor(self):
-        """True when the decoder reads the encoder's sparse output itself (SPARSE), so the network can skip
-        building the dense BEV map."""
-        return self.sparse
+    def reads_encoded_tensor(self, device):
+        """True when, on `device`, the decoder reads the encoder's sparse output itself (the sparse conv3x3), so the
+        network can skip building the dense BEV map."""
+        if self.decoder_type != "conv3x3" or self.sparse is False:
+            return False
+        return self.sparse is True or torch.device(device).type != "cuda"   # auto: sparse where it is faster
 
     def _cell_features(self, batch_dict, cells):
         """Decoded features [M, C] at `cells` (b, y, x) and a tensor whose `sum() * 0` keeps every decoder
         parameter in the graph."""
-        if self.sparse:
+        if self.reads_encoded_tensor(cells.device):
             occupied, x_occ, shape = occupied_rows(batch_dict)
             return support_conv3x3(self.blocks, x_occ, occupied, shape, cells)
         bev = batch_dict["spatial_features"]
