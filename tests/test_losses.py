@@ -3,7 +3,16 @@ import numpy as np
 import pytest
 import torch
 
+from pcdet_bevmae.models import losses
 from pcdet_bevmae.models.losses import density_loss, masked_chamfer
+
+
+@pytest.fixture(params=["compiled", "torch"])
+def nearest_impl(request, monkeypatch):
+    """Both nearest-pair searches: the compiled one CPU tensors take, and the torch one other devices take."""
+    if request.param == "torch":
+        monkeypatch.setattr(losses, "_nearest_pairs", losses._nearest_pairs_torch)
+    return request.param
 
 
 def brute_chamfer(pred, gt, gt_cell):
@@ -36,7 +45,7 @@ def ragged_case(sizes, num_pred, seed):
     ([4, 30, 2], 1),           # one prediction per cell
     ([25, 3, 1, 1, 9, 40], 20),
 ])
-def test_masked_chamfer_matches_brute_force(sizes, num_pred):
+def test_masked_chamfer_matches_brute_force(sizes, num_pred, nearest_impl):
     pred, gt, cells = ragged_case(sizes, num_pred, seed=len(sizes) * 100 + num_pred)
     got = masked_chamfer(pred, gt, cells)
     want = brute_chamfer(pred, gt, cells)
@@ -58,7 +67,7 @@ def test_masked_chamfer_single_point_cell_by_hand():
 
 
 @pytest.mark.parametrize("sizes,num_pred", [([7, 1, 3, 12], 5), ([2, 9], 20)])
-def test_masked_chamfer_gradient_matches_brute_force_autograd(sizes, num_pred):
+def test_masked_chamfer_gradient_matches_brute_force_autograd(sizes, num_pred, nearest_impl):
     pred, gt, cells = ragged_case(sizes, num_pred, seed=7)
     pred_a = pred.clone().requires_grad_(True)
     gt_a = gt.clone().requires_grad_(True)
@@ -71,11 +80,26 @@ def test_masked_chamfer_gradient_matches_brute_force_autograd(sizes, num_pred):
     torch.testing.assert_close(grad_gt, want_gt, rtol=1e-10, atol=1e-13)
 
 
-def test_masked_chamfer_float32_close_to_float64():
+def test_masked_chamfer_float32_close_to_float64(nearest_impl):
     pred, gt, cells = ragged_case([5, 1, 8], 20, seed=3)
     got = masked_chamfer(pred.float(), gt.float(), cells.int())  # int32 cell ids, as collate delivers them
     assert got.dtype == torch.float32
     assert got.item() == pytest.approx(brute_chamfer(pred, gt, cells).item(), rel=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_two_nearest_pair_searches_agree_ties_included(dtype):
+    """Ties (repeated predictions and target points) resolve to the first index in both searches."""
+    pred, gt, cells = ragged_case([6, 1, 40, 3], 20, seed=11)
+    pred, gt = pred.to(dtype), gt.to(dtype)
+    pred[:, 10:] = pred[:, :10]                       # every prediction twice
+    gt = torch.cat([gt, gt[:20]])                     # twenty target points twice
+    cells = torch.cat([cells, cells[:20]])
+    compiled = losses._nearest_pairs(pred, gt, cells)
+    reference = losses._nearest_pairs_torch(pred, gt, cells)
+    for got, want in zip(compiled, reference):
+        assert got.dtype == torch.long and torch.equal(got, want)
+    assert (compiled[0] < 10).all()                   # the first of two equal predictions
 
 
 def test_density_smooth_l1_beta_one_by_hand():

@@ -18,6 +18,7 @@ Whatever the type, `self.blocks(bev)` maps the whole [B, C, H, W] map to the dec
 the tests), and the heads are linear layers applied to the masked cells only (equal to 1x1 convs, but cheaper).
 A head whose loss weight is 0 is not built, so nothing is computed for it and no parameter goes unused.
 """
+import spconv.pytorch as spconv
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -112,33 +113,21 @@ class WindowTransformerBlock(nn.Module):
         return out[:, :, :h, :w]
 
 
-class _SupportConvFn(torch.autograd.Function):
-    """y[s] = sum_k x[index[s, k]] @ weight_k^T over the 9 taps, x being the rows of the occupied cells plus a
-    zero row (index K). Saves x and the two index tables only. The gradient of x needs no scatter: the output
-    cell that reads occupied cell o through tap k is o - offset_k, listed in `reverse` [K, 9] (index S: none)."""
+class _SupportConv(spconv.SparseConv2d):
+    """spconv's 2-D sparse conv (3x3, stride 1, padding 1, no bias), whose output sites are exactly the occupied
+    cells dilated by one, run with the weight of the dense decoder's nn.Conv2d (passed per call, so the module
+    holds no parameter and the state_dict stays the dense one's)."""
 
-    @staticmethod
-    def forward(ctx, x, index, reverse, weight_taps):
-        x_ext = torch.cat([x, x.new_zeros(1, x.shape[1])])
-        out = x.new_zeros(index.shape[0], weight_taps.shape[1])
-        for k in range(weight_taps.shape[0]):
-            out.addmm_(x_ext.index_select(0, index[:, k]), weight_taps[k].t())
-        ctx.save_for_backward(x_ext, index, reverse, weight_taps)
-        return out
+    def __init__(self, channels):
+        super().__init__(channels, channels, 3, padding=1, bias=False)
+        del self.weight
 
-    @staticmethod
-    def backward(ctx, grad_out):
-        x_ext, index, reverse, weight_taps = ctx.saved_tensors
-        grad_x = grad_w = None
-        if ctx.needs_input_grad[0]:
-            g_ext = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])])
-            grad_x = x_ext.new_zeros(reverse.shape[0], x_ext.shape[1])
-            for k in range(weight_taps.shape[0]):
-                grad_x.addmm_(g_ext.index_select(0, reverse[:, k]), weight_taps[k])
-        if ctx.needs_input_grad[3]:
-            grad_w = torch.stack([grad_out.t() @ x_ext.index_select(0, index[:, k])
-                                  for k in range(weight_taps.shape[0])])
-        return grad_x, None, None, grad_w
+    def forward(self, x, conv2d_weight):
+        self.weight = conv2d_weight.permute(0, 2, 3, 1).contiguous()      # [Cout, Cin, 3, 3] -> spconv's KRSC
+        try:
+            return super().forward(x)
+        finally:
+            del self.weight
 
 
 def occupied_rows(batch_dict):
@@ -174,9 +163,9 @@ def occupied_rows(batch_dict):
     return cells, feats.transpose(1, 2).reshape(flat.numel(), c), (b, c, h, w)
 
 
-def support_conv3x3(block, x_occ, occupied, shape, cells):
+def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU of `block` (the conv3x3 decoder's Sequential),
-    evaluated on the support only; returns the outputs [M, C] at `cells` [M, 3] (b, y, x) and the conv values on
+    evaluated on the support only, the conv by `sparse_conv` (a `_SupportConv`); returns the outputs [M, C] at `cells` [M, 3] (b, y, x) and the conv values on
     the support (for the keep-in-graph term). `occupied` [K, 3] (b, y, x) and `x_occ` [K, C]: the cells where the
     map [B, C, H, W] (`shape`) may be non-zero, and their features; the map itself is never built.
 
@@ -193,30 +182,14 @@ def support_conv3x3(block, x_occ, occupied, shape, cells):
     """
     conv, bn = block[0], block[1]
     b, c, h, w = shape
-    hp, wp = h + 2, w + 2                                          # flat indices on a grid padded by one cell
-    device = x_occ.device
-    ob, oy, ox = occupied.unbind(1)
-    num_occ = x_occ.shape[0]
-    occ_flat = (ob * hp + oy + 1) * wp + ox + 1
-    delta = torch.tensor([(dy - 1) * wp + (dx - 1) for dy in range(3) for dx in range(3)], device=device)
-    inside = torch.zeros(b, hp, wp, dtype=torch.bool, device=device)
-    inside[:, 1:h + 1, 1:w + 1] = True
-    mark = torch.zeros(b * hp * wp, dtype=torch.bool, device=device)
-    mark[(occ_flat.unsqueeze(1) + delta).view(-1)] = True
-    sup_flat = torch.nonzero(mark & inside.view(-1)).squeeze(1)    # the support S (inside the map), ascending
-    num_sup = sup_flat.numel()
-    table = torch.full((b * hp * wp,), num_occ, dtype=torch.long, device=device)
-    table[occ_flat] = torch.arange(num_occ, device=device)
-    index = table[sup_flat.unsqueeze(1) + delta]                   # [S, 9] rows of x_occ (num_occ: zero row)
-    table.fill_(num_sup)
-    table[sup_flat] = torch.arange(num_sup, device=device)
-    reverse = table[occ_flat.unsqueeze(1) - delta]                 # [K, 9] the output reading o through tap k
-    weight = conv.weight                                           # [Cout, Cin, 3, 3]
-    weight_taps = weight.permute(2, 3, 0, 1).reshape(9, weight.shape[0], weight.shape[1])
-    # Under autocast the GEMMs run in the autocast dtype, as nn.Conv2d's would; BatchNorm then in fp32.
-    dtype = torch.get_autocast_dtype(device.type) if torch.is_autocast_enabled(device.type) else weight.dtype
-    y = _SupportConvFn.apply(x_occ.to(dtype), index, reverse, weight_taps.to(dtype))   # [S, Cout]
-    y = y.to(torch.promote_types(weight.dtype, torch.float32))
+    x = spconv.SparseConvTensor(x_occ, occupied.int(), [h, w], b)
+    out_sites = sparse_conv(x, conv.weight)
+    # fp32 (at least) for the BatchNorm, whatever the autocast dtype of the GEMMs
+    y = out_sites.features.to(torch.promote_types(conv.weight.dtype, torch.float32))     # [S, Cout] on S
+    num_sup = y.shape[0]
+    site = out_sites.indices.long()
+    table = torch.full((b * h * w,), num_sup, dtype=torch.long, device=x_occ.device)
+    table[(site[:, 0] * h + site[:, 1]) * w + site[:, 2]] = torch.arange(num_sup, device=x_occ.device)
 
     total = b * h * w
     if bn.training:
@@ -230,7 +203,7 @@ def support_conv3x3(block, x_occ, occupied, shape, cells):
                 bn.running_var.mul_(1 - momentum).add_(momentum * var * total / max(total - 1, 1))
     else:
         mean, var = bn.running_mean, bn.running_var
-    want = table[(cells[:, 0] * hp + cells[:, 1] + 1) * wp + cells[:, 2] + 1]
+    want = table[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
     y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]     # the extra row: conv value 0
     out = (y_cells - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
     return F.relu(out), y
@@ -251,6 +224,7 @@ class BEVMAEDecoder(nn.Module):
                 nn.BatchNorm2d(input_channels),
                 nn.ReLU(),
             )
+            self.support_conv = _SupportConv(input_channels)   # no parameters: runs self.blocks[0]'s weight
         elif self.decoder_type == "resblock":
             self.blocks = ResBlock(input_channels)
         elif self.decoder_type == "transformer":
@@ -278,7 +252,7 @@ class BEVMAEDecoder(nn.Module):
         parameter in the graph."""
         if self.reads_encoded_tensor(cells.device):
             occupied, x_occ, shape = occupied_rows(batch_dict)
-            return support_conv3x3(self.blocks, x_occ, occupied, shape, cells)
+            return support_conv3x3(self.blocks, self.support_conv, x_occ, occupied, shape, cells)
         bev = batch_dict["spatial_features"]
         if self.decoder_type == "transformer":
             return self._window_features(bev, cells)

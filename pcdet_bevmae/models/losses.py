@@ -1,14 +1,51 @@
 """BEV-MAE losses, computed sparsely over ragged per-cell point sets."""
+import numba
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 from .amp import float32_outside_autocast
 
 
+@numba.njit(cache=True, nogil=True)
+def _nearest_pairs_kernel(pred, gt, gt_cell, nearest_pred, nearest_gt):
+    """One pass over the target points: the same pairs as `_nearest_pairs_torch` (first index on ties)."""
+    num_pred = pred.shape[1]
+    best = np.full(nearest_gt.shape, np.inf, dtype=pred.dtype)
+    for i in range(gt.shape[0]):
+        cell = gt_cell[i]
+        closest, closest_l = np.inf, 0
+        for l in range(num_pred):
+            d0 = gt[i, 0] - pred[cell, l, 0]
+            d1 = gt[i, 1] - pred[cell, l, 1]
+            d2 = gt[i, 2] - pred[cell, l, 2]
+            sq = d0 * d0 + d1 * d1 + d2 * d2
+            if sq < closest:
+                closest, closest_l = sq, l
+            if sq < best[cell, l]:
+                best[cell, l] = sq
+                nearest_gt[cell, l] = i
+        nearest_pred[i] = closest_l
+
+
 def _nearest_pairs(pred, gt, gt_cell):
     """Without gradients: for each target point the index of its nearest prediction in its cell [N], and for each
     prediction (cell, l) the index of its nearest target point in that cell [M, L] (N where the cell has none).
-    The [N, L] squared distances are built one coordinate at a time; no [N, L, 3] tensor is kept."""
+    On CPU tensors one compiled pass; elsewhere `_nearest_pairs_torch`."""
+    if pred.device.type != "cpu":
+        return _nearest_pairs_torch(pred, gt, gt_cell)
+    num_cells, num_pred, _ = pred.shape
+    nearest_pred = np.empty(gt.shape[0], dtype=np.int64)
+    nearest_gt = np.full((num_cells, num_pred), gt.shape[0], dtype=np.int64)
+    with torch.no_grad():
+        _nearest_pairs_kernel(pred.detach().numpy(), gt.detach().to(pred.dtype).numpy(), gt_cell.numpy(),
+                              nearest_pred, nearest_gt)
+    return torch.from_numpy(nearest_pred), torch.from_numpy(nearest_gt)
+
+
+def _nearest_pairs_torch(pred, gt, gt_cell):
+    """`_nearest_pairs` in torch ops, for any device. The [N, L] squared distances are built one coordinate at a
+    time; no [N, L, 3] tensor is kept."""
     num_cells, num_pred, _ = pred.shape
     num_gt = gt.shape[0]
     with torch.no_grad():
