@@ -1,6 +1,7 @@
 """Time per frame of each stage of the pre-training data pipeline, in one process (= one DataLoader worker).
 
     python benchmarks/data_pipeline.py --cfg_file cfgs/waymo/bevmae_pretrain.yaml --points DIR [--frames N]
+        [--threads 1]
 
 DIR holds `.npy` / `.bin` scans with the columns of the config's src_feature_list (x, y, z, intensity,
 elongation for Waymo), or is a processed-Waymo DATA_PATH. Without --points, Waymo-sized frames (~150k points)
@@ -12,10 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_common import add_threads_arg, load_warning, pin_threads  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset  # noqa: E402
@@ -27,6 +28,7 @@ def parse_args():
     parser.add_argument("--cfg_file", default="cfgs/waymo/bevmae_pretrain.yaml")
     parser.add_argument("--points", default=None, help="folder of scans or processed-Waymo root")
     parser.add_argument("--frames", type=int, default=20)
+    add_threads_arg(parser, default=1)   # a DataLoader worker's view
     return parser.parse_args()
 
 
@@ -71,7 +73,7 @@ def time_frame(dataset, index):
 
 def main():
     args = parse_args()
-    torch.set_num_threads(1)
+    threads = pin_threads(args.threads)
     points = frames_dir(args.points, args.frames)
     dataset = build(args.cfg_file, points)
     frames = min(args.frames, len(dataset))
@@ -82,16 +84,19 @@ def main():
         rows.append(stages)
         sizes.append((n_points, n_voxels))
     names = list(rows[0])
-    med = {n: 1000 * float(np.median([r[n] for r in rows])) for n in names}
+    ms = {n: [1000 * r[n] for r in rows] for n in names}
     print(f"config {args.cfg_file}; {frames} frames; median {np.median([s[0] for s in sizes]):.0f} points and "
-          f"{np.median([s[1] for s in sizes]):.0f} voxels per frame in range; one process, torch threads 1")
-    print(f"| {'stage':<16} | ms / frame (median) |")
-    print(f"|{'-' * 18}|{'-' * 21}|")
+          f"{np.median([s[1] for s in sizes]):.0f} voxels per frame in range; one process, torch threads {threads}")
+    warning = load_warning()
+    if warning:
+        print(warning)
+    print(f"| {'stage':<16} | ms / frame: median | min | max |")
+    print(f"|{'-' * 18}|{'-' * 20}|-----|-----|")
     for name in names:
-        print(f"| {name:<16} | {med[name]:>19.1f} |")
-    total = sum(med.values())
-    print(f"| {'total':<16} | {total:>19.1f} |")
-    print(f"voxelize + mask + targets: {med['voxelize'] + med['mask + targets']:.1f} ms per frame")
+        print(f"| {name:<16} | {np.median(ms[name]):>18.1f} | {min(ms[name]):.1f} | {max(ms[name]):.1f} |")
+    total = sum(float(np.median(v)) for v in ms.values())
+    print(f"| {'total':<16} | {total:>18.1f} | | |")
+    print(f"voxelize + mask + targets: {np.median(ms['voxelize']) + np.median(ms['mask + targets']):.1f} ms per frame")
 
 
 if __name__ == "__main__":

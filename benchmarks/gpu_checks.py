@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from scan_frames import frames_dir  # noqa: E402
-from step_overhead import Meter, voxelized_frames  # noqa: E402
+from bench_common import Meter  # noqa: E402
+from step_overhead import voxelized_frames  # noqa: E402
 from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402

@@ -1,13 +1,13 @@
 """What the masking strategy and the decoder cost: the paper's masking-strategy and decoder tables, as ratios.
 
-    python benchmarks/masking_compare.py [--points DIR] [--batch_size B] [--steps S] [--device cpu|cuda]
-                                         [--variants bev,resblock,transformer,voxel,bev_sparse]
+    python benchmarks/masking_compare.py [--points DIR] [--batch_size B] [--steps 5] [--threads 2]
+                                         [--device cpu|cuda] [--variants bev,resblock,transformer,voxel,bev_sparse]
 
 In one process, alternating between the variants step by step, after warm-up: a whole pre-training step
 (masking and targets, VFE, encoder, decoder, loss, backward, optimizer step) of each ablation config on the
 same voxelized frames, and the encoder alone (forward + backward on all voxels, as in step_overhead.py).
-Medians of the wall time and of the peak memory of each call (RSS growth on CPU, max allocated on CUDA),
-reported against BEV masking with the conv3x3 decoder. The paper (8 GPUs): BEV 1x / 4.1 GB vs voxel
+Medians (and min-max) of the wall time and medians of the peak memory of each call (RSS growth on CPU, max
+allocated on CUDA), reported against BEV masking with the dense conv3x3 decoder. The paper (8 GPUs): BEV 1x / 4.1 GB vs voxel
 1.4x / 12.6 GB; decoders conv3x3 1x, resblock 1.2x, transformer 1.4x.
 DIR holds `.npy` / `.bin` frames (x, y, z, intensity, elongation); without it, Waymo-sized frames are generated.
 The last line is `voxel_time_ratio=.. voxel_mem_ratio=.. resblock_time_ratio=.. transformer_time_ratio=..`.
@@ -24,7 +24,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from step_overhead import Meter, voxelized_frames  # noqa: E402
+from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread  # noqa: E402
+from step_overhead import voxelized_frames  # noqa: E402
 
 from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
@@ -37,7 +38,7 @@ from pcdet_bevmae.schema import validate_config  # noqa: E402
 ABLATIONS = HERE.parent / "cfgs" / "waymo" / "ablations"
 # name: (label, config, MODEL.DECODER overrides, paper time, paper memory)
 VARIANTS = {
-    "bev": ("BEV masking, conv3x3 decoder", "masking_bev.yaml", {}, "1x", "4.1 GB"),
+    "bev": ("BEV masking, conv3x3 decoder (dense)", "masking_bev.yaml", {"SPARSE": False}, "1x", "4.1 GB"),
     "resblock": ("BEV masking, resblock decoder", "decoder_resblock.yaml", {}, "1.2x", "-"),
     "transformer": ("BEV masking, transformer decoder", "decoder_transformer.yaml", {}, "1.4x", "-"),
     "voxel": ("voxel masking, sparse inverse-conv decoder", "masking_voxel.yaml", {}, "1.4x", "12.6 GB"),
@@ -49,10 +50,11 @@ def parse_args():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--points", default=None)
     parser.add_argument("--batch_size", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--variants", default="bev,resblock,transformer,voxel")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_threads_arg(parser)
     return parser.parse_args()
 
 
@@ -106,6 +108,7 @@ class Variant:
 
 def main():
     args = parse_args()
+    threads = pin_threads(args.threads)
     device = torch.device(args.device)
     keys = [k.strip() for k in args.variants.split(",") if k.strip()]
     unknown = sorted(set(keys) - set(VARIANTS))
@@ -126,21 +129,28 @@ def main():
             if i >= args.warmup:
                 rows[key].append((seconds, peak))
     med = {k: (float(np.median([r[0] for r in v])), float(np.median([r[1] for r in v]))) for k, v in rows.items()}
+    span = {k: spread([r[0] for r in v]) for k, v in rows.items()}
 
     voxels = np.median([len(f["voxels"]) for f in reference.frames])
     print(f"device {device}; batch {args.batch_size}; {args.steps} timed steps after {args.warmup} warm-up, "
-          f"variants alternating; median {voxels:.0f} voxels per frame; torch threads {torch.get_num_threads()}")
+          f"variants alternating; median {voxels:.0f} voxels per frame; torch threads {threads}")
+    warning = load_warning()
+    if warning:
+        print(warning)
     base_s, base_m = med["bev"]
     enc_s, enc_m = med["encoder"]
-    print("| variant | config | parameters | median step s | time vs BEV conv3x3 | peak memory MB | "
+    print("| variant | config | parameters | median step s (min-max) | time vs BEV conv3x3 | peak memory MB | "
           "memory vs BEV conv3x3 | time vs encoder | paper time | paper memory |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for v in variants:
         s, m = med[v.key]
-        print(f"| {v.label} | {v.cfg_name} | {v.num_params:,} | {s:.3f} | {s / base_s:.2f}x | {m / 2**20:.0f} | "
-              f"{m / max(base_m, 1):.2f}x | {s / enc_s:.2f}x | {v.paper_time} | {v.paper_mem} |")
-    print(f"| encoder alone (fwd + bwd, all voxels) | - | - | {enc_s:.3f} | {enc_s / base_s:.2f}x | "
-          f"{enc_m / 2**20:.0f} | {enc_m / max(base_m, 1):.2f}x | 1.00x | - | - |")
+        low, high = span[v.key][1:]
+        print(f"| {v.label} | {v.cfg_name} | {v.num_params:,} | {s:.3f} ({low:.2f}-{high:.2f}) | "
+              f"{s / base_s:.2f}x | {m / 2**20:.0f} | {m / max(base_m, 1):.2f}x | {s / enc_s:.2f}x | "
+              f"{v.paper_time} | {v.paper_mem} |")
+    low, high = span["encoder"][1:]
+    print(f"| encoder alone (fwd + bwd, all voxels) | - | - | {enc_s:.3f} ({low:.2f}-{high:.2f}) | "
+          f"{enc_s / base_s:.2f}x | {enc_m / 2**20:.0f} | {enc_m / max(base_m, 1):.2f}x | 1.00x | - | - |")
     ratios = []
     for key, name in (("voxel", "voxel"), ("resblock", "resblock"), ("transformer", "transformer"),
                       ("bev_sparse", "bev_sparse")):

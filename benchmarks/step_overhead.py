@@ -1,20 +1,19 @@
 """What BEV-MAE costs on top of the encoder it trains.
 
-    python benchmarks/step_overhead.py --cfg_file CFG --points DIR --batch_size B --steps S [--device cpu|cuda]
+    python benchmarks/step_overhead.py [--cfg_file CFG] [--points DIR] [--batch_size 2] [--steps 5] [--threads 2]
+        [--device cpu|cuda] [--set KEY VALUE ...]
 
 In one process, alternating, after warm-up:
 - step: a whole pre-training step on already voxelized frames: masking and targets, token VFE, encoder,
-  HeightCompression, decoder, loss, backward, optimizer step;
+  HeightCompression (not built by the sparse decoder), decoder, loss, backward, optimizer step;
 - encoder: the same encoder's forward + backward on the same voxels (MeanVFE features, nothing masked).
-Medians of the wall time, and the peak memory of each (RSS growth on CPU, max allocated on CUDA).
+Median, min and max of the wall time and of the peak memory of each (RSS growth on CPU, max allocated on CUDA).
 DIR holds `.npy` / `.bin` frames (x, y, z, intensity, elongation); without it, Waymo-sized frames are generated.
-The last line is `overhead_ratio=X peak_mem_ratio=Y step_s=A encoder_s=B`.
+The last line is `overhead_ratio=X peak_mem_ratio=Y step_s=A encoder_s=B` (ratios of the medians).
 """
 import argparse
 import copy
-import ctypes
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,15 +21,16 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
-from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
+from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
 from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
-from pcdet_bevmae.schema import MASKING_STEPS  # noqa: E402
+from pcdet_bevmae.schema import MASKING_STEPS, validate_config  # noqa: E402
 
 
 def parse_args():
@@ -38,54 +38,12 @@ def parse_args():
     parser.add_argument("--cfg_file", default="cfgs/waymo/bevmae_pretrain.yaml")
     parser.add_argument("--points", default=None)
     parser.add_argument("--batch_size", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=5, help="timed steps (at least 5 for min / median / max)")
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_threads_arg(parser)
     parser.add_argument("--set", dest="set_cfgs", nargs=argparse.REMAINDER, default=None)
     return parser.parse_args()
-
-
-def proc_status_bytes(field):
-    """A memory figure of this process from /proc/self/status: VmRSS (now) or VmHWM (peak)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1]) * 1024
-    return 0
-
-
-def reset_peak_rss():
-    """Hand freed heap memory back to the OS, then restart the peak counter, so each call's growth counts."""
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except OSError:
-        pass
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
-
-
-class Meter:
-    """Wall time and peak memory growth of one call."""
-
-    def __init__(self, device):
-        self.device = device
-
-    def __call__(self, fn):
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            torch.cuda.reset_peak_memory_stats()
-            base = torch.cuda.memory_allocated()
-        else:
-            reset_peak_rss()
-            base = proc_status_bytes("VmRSS")
-        start = time.perf_counter()
-        fn()
-        if self.device.type == "cuda":
-            torch.cuda.synchronize()
-            peak = torch.cuda.max_memory_allocated() - base
-        else:
-            peak = proc_status_bytes("VmHWM") - base
-        return time.perf_counter() - start, peak
 
 
 def voxelized_frames(dataset, count):
@@ -107,14 +65,15 @@ def voxelized_frames(dataset, count):
 
 def main():
     args = parse_args()
+    threads = pin_threads(args.threads)
     device = torch.device(args.device)
     cfg = cfg_from_yaml_file(args.cfg_file)
     if args.set_cfgs:
-        from pcdet_bevmae.config import cfg_from_list
         cfg_from_list(args.set_cfgs, cfg)
     points = frames_dir(args.points, args.batch_size * 2)
     cfg.DATA_CONFIG.DATASET = "FolderDataset"
     cfg.DATA_CONFIG.DATA_PATH = points
+    validate_config(cfg)
     dataset = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
     model = build_network(cfg.MODEL, len(cfg.CLASS_NAMES), dataset).to(device).train()
     optimizer = build_optimizer(model, cfg.OPTIMIZATION)
@@ -147,15 +106,23 @@ def main():
             if i >= args.warmup:
                 results[name].append((seconds, peak))
 
-    med = {name: (float(np.median([r[0] for r in rows])), float(np.median([r[1] for r in rows])))
-           for name, rows in results.items()}
     voxels = np.median([len(f["voxels"]) for f in frames])
-    print(f"config {args.cfg_file}; device {device}; batch {args.batch_size}; {args.steps} timed steps after "
-          f"{args.warmup} warm-up; median {voxels:.0f} voxels per frame; torch threads {torch.get_num_threads()}")
-    print("| measured | median s | peak memory MB |")
-    print("|---|---|---|")
-    for name, (seconds, peak) in med.items():
-        print(f"| {name} | {seconds:.3f} | {peak / 2**20:.0f} |")
+    decoder = model.bevmae_decoder
+    form = "sparse" if getattr(decoder, "reads_encoded_tensor", lambda d: False)(device) else "dense"
+    print(f"config {args.cfg_file}; decoder {cfg.MODEL.DECODER.get('TYPE')} ({form}); device {device}; batch "
+          f"{args.batch_size}; {args.steps} timed steps after {args.warmup} warm-up; median {voxels:.0f} voxels "
+          f"per frame; torch threads {threads}")
+    warning = load_warning()
+    if warning:
+        print(warning)
+    print("| measured | median s | min s | max s | peak memory MB (median) |")
+    print("|---|---|---|---|---|")
+    med = {}
+    for name, rows in results.items():
+        seconds = spread([r[0] for r in rows])
+        memory = spread([r[1] for r in rows])
+        med[name] = (seconds[0], memory[0])
+        print(f"| {name} | {seconds[0]:.3f} | {seconds[1]:.3f} | {seconds[2]:.3f} | {memory[0] / 2**20:.0f} |")
     overhead = med["step"][0] / med["encoder"][0]
     mem_ratio = med["step"][1] / max(med["encoder"][1], 1)
     print(f"overhead_ratio={overhead:.3f} peak_mem_ratio={mem_ratio:.3f} step_s={med['step'][0]:.4f} "
