@@ -123,6 +123,8 @@ def _coerce(key, value, current):
         return [cast(_parse_literal(v) if isinstance(v, str) else v) for v in items]
     if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if "auto" in (value, current) and isinstance(value, (bool, str)) and isinstance(current, (bool, str)):
+        return value      # a True / False / auto switch (e.g. MODEL.DECODER.SPARSE)
     raise ConfigError(
         f"--set {key}: value {value!r} is a {type(value).__name__}, the config holds a {type(current).__name__} "
         f"({current!r})"

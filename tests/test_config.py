@@ -211,6 +211,16 @@ def test_cfg_from_list_int_into_float_key():
     assert cfg.OPTIMIZATION.LR == 1.0 and isinstance(cfg.OPTIMIZATION.LR, float)
 
 
+def test_cfg_from_list_switches_between_auto_and_a_bool():
+    cfg = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
+    assert cfg.MODEL.DECODER.SPARSE == "auto"
+    for raw, want in (("False", False), ("auto", "auto"), ("True", True), ("auto", "auto")):
+        cfg_from_list(["MODEL.DECODER.SPARSE", raw], cfg)
+        assert cfg.MODEL.DECODER.SPARSE is want or cfg.MODEL.DECODER.SPARSE == want == "auto"
+    with pytest.raises(ConfigError, match="is a bool, the config holds a str"):
+        cfg_from_list(["DATA_CONFIG.DATASET", "True"], cfg)      # other strings keep their type
+
+
 def test_cfg_from_list_list_values():
     cfg = small_cfg()
     cfg_from_list(["DATA_CONFIG.POINT_CLOUD_RANGE", "[0, 0, -2, 6.4, 6.4, 4]"], cfg)
