@@ -204,7 +204,7 @@ class LrLog:
             self.lr[step - 1] = value     # logged after the step of iteration step - 1
 
 
-def _warmup_run(start_epoch, warmup_epochs, epochs=3):
+def _warmup_run(ckpt_dir, start_epoch, warmup_epochs, epochs=3):
     """The real loop (train_model) over 4 one-scan batches per epoch of a tiny BEV-MAE, sgd with warm-up."""
     import logging
 
@@ -226,15 +226,15 @@ def _warmup_run(start_epoch, warmup_epochs, epochs=3):
     scheduler, warmup = build_scheduler(optimizer, len(loader), epochs, start_epoch - 1, cfg.OPTIMIZATION)
     log = LrLog()
     train_model(model, optimizer, loader, sampler, scheduler, cfg.OPTIMIZATION, "cpu", start_epoch, epochs,
-                start_epoch * len(loader), 0, log, "unused", logging.getLogger("test"), ckpt_save_interval=100,
+                start_epoch * len(loader), 0, log, ckpt_dir, logging.getLogger("test"), ckpt_save_interval=100,
                 show_bar=False, warmup=warmup)
     return log.lr
 
 
-def test_lr_warmup_replaces_the_schedule_in_the_first_epochs(one_thread):
+def test_lr_warmup_replaces_the_schedule_in_the_first_epochs(tmp_path, one_thread):
     """OpenPCDet: CosineWarmupLR(T_max = WARMUP_EPOCH * iters, eta_min = LR / DIV_FACTOR) while
     epoch < WARMUP_EPOCH, then LambdaLR's step decay; numbers worked out by hand (4 iterations an epoch)."""
-    lr = _warmup_run(start_epoch=0, warmup_epochs=1)
+    lr = _warmup_run(tmp_path, start_epoch=0, warmup_epochs=1)
     eta_min = 0.01 / 10
     for it in range(4):
         assert lr[it] == pytest.approx(eta_min + (0.01 - eta_min) * (1 - math.cos(math.pi * it / 4)) / 2)
@@ -243,8 +243,8 @@ def test_lr_warmup_replaces_the_schedule_in_the_first_epochs(one_thread):
     assert all(lr[it] == pytest.approx(0.001) for it in range(8, 12))   # epoch 2 >= DECAY_STEP_LIST[0]
 
 
-def test_lr_warmup_continues_after_a_resume_inside_it(one_thread):
-    lr = _warmup_run(start_epoch=1, warmup_epochs=2)                    # resumed after epoch 0 of 2 warm-up
+def test_lr_warmup_continues_after_a_resume_inside_it(tmp_path, one_thread):
+    lr = _warmup_run(tmp_path, start_epoch=1, warmup_epochs=2)    # resumed after epoch 0 of 2 warm-up
     assert sorted(lr) == list(range(4, 12))
     assert [round(lr[it], 7) for it in (4, 5, 6, 7)] == [0.0055, 0.0072221, 0.008682, 0.0096575]
     assert all(lr[it] == pytest.approx(0.001) for it in range(8, 12))
