@@ -56,7 +56,6 @@ import json
 import os
 import subprocess
 import sys
-import traceback
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]

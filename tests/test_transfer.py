@@ -507,6 +507,7 @@ def test_export_zero_new_features_gives_a_four_feature_checkpoint_to_a_five_feat
     export_backbone(ckpts["res"], xyzi, keep_features=["x", "y", "z", "intensity"], feature_list=WAYMO_FEATURES,
                     out=lambda _: None)
     four = torch.load(xyzi, weights_only=True)["model_state"][FIRST_LAYER_KEY]
+    assert tuple(four.shape) == (16, 3, 3, 3, 4)
     with pytest.raises(TransferError, match="add --zero_new_features"):
         export_backbone(xyzi, tmp_path / "five.pth", keep_features=WAYMO_FEATURES, out=lambda _: None)
     assert not (tmp_path / "five.pth").exists()
