@@ -165,8 +165,8 @@ def occupied_rows(batch_dict):
 
 def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     """Conv2d 3x3 (padding 1, no bias) + BatchNorm2d + ReLU of `block` (the conv3x3 decoder's Sequential),
-    evaluated on the support only, the conv by `sparse_conv` (a `_SupportConv`); returns the outputs [M, C] at `cells` [M, 3] (b, y, x) and the conv values on
-    the support (for the keep-in-graph term). `occupied` [K, 3] (b, y, x) and `x_occ` [K, C]: the cells where the
+    evaluated on the support only, the conv by `sparse_conv` (a `_SupportConv`); returns the outputs [M, C] at
+    `cells` [M, 3] (b, y, x). `occupied` [K, 3] (b, y, x) and `x_occ` [K, C]: the cells where the
     map [B, C, H, W] (`shape`) may be non-zero, and their features; the map itself is never built.
 
     Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. The BEV map is zero
@@ -193,8 +193,13 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
 
     total = b * h * w
     if bn.training:
-        mean = y.sum(0) / total
-        var = (((y - mean) ** 2).sum(0) + (total - num_sup) * mean ** 2) / total
+        if num_sup:
+            var_sup, mean_sup = torch.var_mean(y, dim=0, correction=0)       # over S, one fused pass
+        else:
+            var_sup = mean_sup = y.new_zeros(y.shape[1])
+        mean = mean_sup * (num_sup / total)
+        # sum over all N positions of (y - mean)^2 = |S| (var_S + (mean_S - mean)^2) + (N - |S|) mean^2
+        var = (num_sup * (var_sup + (mean_sup - mean) ** 2) + (total - num_sup) * mean ** 2) / total
         if bn.track_running_stats:
             with torch.no_grad():
                 bn.num_batches_tracked.add_(1)
@@ -206,7 +211,7 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     want = table[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
     y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]     # the extra row: conv value 0
     out = (y_cells - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
-    return F.relu(out), y
+    return F.relu(out)
 
 
 class BEVMAEDecoder(nn.Module):
@@ -248,8 +253,7 @@ class BEVMAEDecoder(nn.Module):
         return self.sparse is True or torch.device(device).type != "cuda"   # auto: sparse where it is faster
 
     def _cell_features(self, batch_dict, cells):
-        """Decoded features [M, C] at `cells` (b, y, x) and a tensor whose `sum() * 0` keeps every decoder
-        parameter in the graph."""
+        """Decoded features [M, C] at `cells` (b, y, x)."""
         if self.reads_encoded_tensor(cells.device):
             occupied, x_occ, shape = occupied_rows(batch_dict)
             return support_conv3x3(self.blocks, self.support_conv, x_occ, occupied, shape, cells)
@@ -257,7 +261,7 @@ class BEVMAEDecoder(nn.Module):
         if self.decoder_type == "transformer":
             return self._window_features(bev, cells)
         out = self.blocks(bev)
-        return out[cells[:, 0], :, cells[:, 1], cells[:, 2]], out
+        return out[cells[:, 0], :, cells[:, 1], cells[:, 2]]
 
     def _window_features(self, bev, cells):
         block = self.blocks
@@ -267,22 +271,22 @@ class BEVMAEDecoder(nn.Module):
         tokens, valid = block.partition(bev)
         window = (cells[:, 0] * n_h + cells[:, 1] // ws) * n_w + cells[:, 2] // ws
         used, slot = torch.unique(window, return_inverse=True)
-        if used.numel() == 0:  # still run one window, so the parameters stay in the graph
+        if used.numel() == 0:  # no masked cell: one window still runs (forward_windows takes no empty batch)
             used = torch.zeros(1, dtype=torch.long, device=bev.device)
         out = block.forward_windows(tokens[used], valid[used % (n_h * n_w)])
         position = (cells[:, 1] % ws) * ws + cells[:, 2] % ws
-        return out[slot, position], out
+        return out[slot, position]
 
     def forward(self, batch_dict):
         cells = batch_dict["bev_mask_cells"].long()  # (b, cell_y, cell_x)
-        feats, decoded = self._cell_features(batch_dict, cells)
+        feats = self._cell_features(batch_dict, cells)
         if self.coord_head is not None:
             batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
         if self.density_head is not None:
             batch_dict["bevmae_pred_density"] = self.density_head(feats).squeeze(1)
-        # Keeps every decoder parameter in the graph when a batch has no masked cell (summed in fp32 at least:
-        # an fp16 sum of the map overflows to inf, and inf * 0 is NaN).
-        batch_dict["bevmae_zero"] = decoded.sum(dtype=torch.promote_types(decoded.dtype, torch.float32)) * 0.0
+        # Keeps every decoder parameter in the graph when a batch has no masked cell (from the parameters, not
+        # the decoded map: no pass over the map, and no fp16 sum of it that could overflow to inf, inf * 0 = NaN).
+        batch_dict["bevmae_zero"] = sum(p.sum() for p in self.parameters()) * 0.0
         return batch_dict
 
 
