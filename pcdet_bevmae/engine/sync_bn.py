@@ -1,7 +1,7 @@
 """Synchronized BatchNorm on any device.
 
-torch's SyncBatchNorm runs only on GPUs. On CPU (gloo) the batch statistics are all-reduced here with the
-a differentiable all-reduce instead. Parameter and buffer names are those of BatchNorm,
+torch's SyncBatchNorm runs only on GPUs. On CPU (gloo) the batch statistics are all-reduced here with a
+differentiable all-reduce instead (also used by the sparse decoder's BatchNorm, see models/decoders.py). Parameter and buffer names are those of BatchNorm,
 so checkpoints are unchanged.
 """
 import torch
@@ -23,6 +23,17 @@ class _AllReduceSum(torch.autograd.Function):
         grad = grad.clone()
         dist.all_reduce(grad)
         return grad
+
+
+def all_reduce_sum(tensor):
+    """Differentiable sum of `tensor` over all ranks."""
+    return _AllReduceSum.apply(tensor)
+
+
+def synchronizes(bn):
+    """Whether `bn` is a synchronised BatchNorm (torch's or ours) in a running job of several ranks."""
+    return isinstance(bn, (nn.SyncBatchNorm, CPUSyncBatchNorm)) and bn.training and dist.is_available() \
+        and dist.is_initialized() and dist.get_world_size() > 1
 
 
 class CPUSyncBatchNorm(nn.modules.batchnorm._BatchNorm):

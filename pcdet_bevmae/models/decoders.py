@@ -23,6 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from ..engine.sync_bn import all_reduce_sum, synchronizes
+
 DECODER_TYPES = ("conv3x3", "resblock", "transformer")
 
 
@@ -191,21 +193,30 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     table = torch.full((b * h * w,), num_sup, dtype=torch.long, device=x_occ.device)
     table[(site[:, 0] * h + site[:, 1]) * w + site[:, 2]] = torch.arange(num_sup, device=x_occ.device)
 
-    total = b * h * w
-    if bn.training:
+    positions = b * h * w
+    if synchronizes(bn):
+        # --sync_bn: the statistics of every rank's positions together, as the synchronised BatchNorm of the
+        # dense decoder computes them
+        sums = all_reduce_sum(torch.cat([y.sum(0), y.new_tensor([float(positions)])]))
+        count = float(sums[-1])
+        mean = sums[:-1] / count
+        var = all_reduce_sum(((y - mean) ** 2).sum(0) + (positions - num_sup) * mean ** 2) / count
+    elif bn.training:
+        count = positions
         if num_sup:
             var_sup, mean_sup = torch.var_mean(y, dim=0, correction=0)       # over S, one fused pass
         else:
             var_sup = mean_sup = y.new_zeros(y.shape[1])
-        mean = mean_sup * (num_sup / total)
+        mean = mean_sup * (num_sup / count)
         # sum over all N positions of (y - mean)^2 = |S| (var_S + (mean_S - mean)^2) + (N - |S|) mean^2
-        var = (num_sup * (var_sup + (mean_sup - mean) ** 2) + (total - num_sup) * mean ** 2) / total
+        var = (num_sup * (var_sup + (mean_sup - mean) ** 2) + (count - num_sup) * mean ** 2) / count
+    if bn.training:
         if bn.track_running_stats:
             with torch.no_grad():
                 bn.num_batches_tracked.add_(1)
                 momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
                 bn.running_mean.mul_(1 - momentum).add_(momentum * mean)
-                bn.running_var.mul_(1 - momentum).add_(momentum * var * total / max(total - 1, 1))
+                bn.running_var.mul_(1 - momentum).add_(momentum * var * count / max(count - 1, 1))
     else:
         mean, var = bn.running_mean, bn.running_var
     want = table[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
