@@ -151,8 +151,9 @@ class VoxelMAEDecoder(nn.Module):
             batch_dict["voxelmae_pred_points"] = self.coord_head(out).view(-1, self.num_pred_points, 3)
         else:
             batch_dict["voxelmae_pred_points"] = d1.features.new_zeros((0, self.num_pred_points, 3))
-        features = d1.features   # summed in fp32 at least: an fp16 sum can overflow to inf, and inf * 0 is NaN
-        batch_dict["voxelmae_zero"] = features.sum(dtype=torch.promote_types(features.dtype, torch.float32)) * 0.0
+        # Keeps every decoder parameter in the graph, from the parameters as BEVMAEDecoder does (no pass over the
+        # decoded features, no fp16 sum that could overflow to inf, and inf * 0 is NaN).
+        batch_dict["voxelmae_zero"] = sum(p.sum() for p in self.parameters()) * 0.0
         return batch_dict
 
 
