@@ -52,7 +52,11 @@ $(VENV)/.installed-test: $(VENV)/.installed
 
 venv install: $(VENV)/.installed
 
-demo: $(VENV)/.installed
+$(VENV)/.installed-viz: $(VENV)/.installed
+	$(PIP) install -q -e ".[$(SPCONV_EXTRA),viz]"
+	touch $@
+
+demo: $(VENV)/.installed-viz
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA) --num_frames $(DEMO_FRAMES)
 	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo --epochs $(DEMO_EPOCHS)
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA)_frame --format npy --num_frames 1 --seed 7 --quiet

@@ -30,6 +30,8 @@ setup(
         "cu124": ["spconv-cu124>=2.3"],
         "cu126": ["spconv-cu126>=2.3"],
         "test": ["pytest>=7"],
+        # tools/visualize.py, the TensorBoard pictures and the probe's plots.
+        "viz": ["matplotlib>=3.6"],
         # tools/create_infos.py nuscenes. The devkit pins numpy < 2: give it an environment of its own (README).
         "nuscenes": ["nuscenes-devkit>=1.2.0"],
         # tools/create_infos.py waymo (no TensorFlow; numba, a core dependency, speeds up the record checksums).
