@@ -94,13 +94,25 @@ class Meter:
     - `seconds, growth = meter(fn)`: wall time of fn() and its peak memory above what was in use before it
       (RSS on CPU, allocated bytes on CUDA, synchronized);
     - `meter.process_peak`: the process's peak over its whole life so far (VmHWM on CPU, max allocated on CUDA),
-      kept across the per-call counter resets.
+      kept across the per-call counter resets;
+    - `meter.time(fn)`: the wall time alone. Measuring memory on CPU hands the freed heap back to the OS first,
+      so the call then pays page faults a training loop does not: time and memory are best taken in separate calls.
     """
 
     def __init__(self, device):
         self.device = device
         self.cuda = getattr(device, "type", str(device)) == "cuda"
         self._peak = 0
+
+    def time(self, fn):
+        import torch
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+        start = time.perf_counter()
+        fn()
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter() - start
 
     def _read_peak(self):
         if self.cuda:

@@ -1,15 +1,17 @@
 """What BEV-MAE costs on top of the encoder it trains.
 
     python benchmarks/step_overhead.py [--cfg_file CFG] [--points DIR] [--batch_size 2] [--steps 5] [--threads 2]
-        [--device cpu|cuda] [--set KEY VALUE ...]
+        [--memory_steps 3] [--device cpu|cuda] [--set KEY VALUE ...]
 
-In one process, alternating, after warm-up:
+In one process, after warm-up, in pairs on the same batch (the order alternating from pair to pair):
 - step: a whole pre-training step on already voxelized frames: masking and targets, token VFE, encoder,
   HeightCompression (not built by the sparse decoder), decoder, loss, backward, optimizer step;
 - encoder: the same encoder's forward + backward on the same voxels (MeanVFE features, nothing masked).
-Median, min and max of the wall time and of the peak memory of each (RSS growth on CPU, max allocated on CUDA).
+Median, min and max of the wall time of each; then, in separate calls, the median peak memory of each (RSS growth
+on CPU, max allocated on CUDA).
 DIR holds `.npy` / `.bin` frames (x, y, z, intensity, elongation); without it, Waymo-sized frames are generated.
-The last line is `overhead_ratio=X peak_mem_ratio=Y step_s=A encoder_s=B` (ratios of the medians).
+The last line is `overhead_ratio=X paired_ratio=P peak_mem_ratio=Y step_s=A encoder_s=B`: X and Y ratios of the
+medians, P the median of the pairs' step / encoder.
 """
 import argparse
 import copy
@@ -39,6 +41,7 @@ def parse_args():
     parser.add_argument("--points", default=None)
     parser.add_argument("--batch_size", type=int, default=2)
     parser.add_argument("--steps", type=int, default=5, help="timed steps (at least 5 for min / median / max)")
+    parser.add_argument("--memory_steps", type=int, default=3, help="calls of each measured for peak memory")
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     add_threads_arg(parser)
@@ -98,13 +101,22 @@ def main():
         batch["encoded_spconv_tensor"].features.sum().backward()
 
     meter = Meter(device)
-    results = {"step": [], "encoder": []}
-    for i in range(args.warmup + args.steps):
+    fns = {"step": full_step, "encoder": encoder_only}
+    for i in range(args.warmup):
+        for fn in fns.values():
+            fn(batches[i % len(batches)])
+    # Time and memory in separate calls (see Meter.time); each timed pair runs both on the same batch, in an
+    # order that alternates, so drift and the cache one leaves for the other fall on both alike.
+    times = {name: [] for name in fns}
+    for i in range(args.steps):
         samples = batches[i % len(batches)]
-        for name, fn in (("step", full_step), ("encoder", encoder_only)):
-            seconds, peak = meter(lambda: fn(samples))
-            if i >= args.warmup:
-                results[name].append((seconds, peak))
+        for name in (("step", "encoder") if i % 2 == 0 else ("encoder", "step")):
+            times[name].append(meter.time(lambda: fns[name](samples)))
+    memory = {name: [] for name in fns}
+    for i in range(args.memory_steps):
+        samples = batches[i % len(batches)]
+        for name in (("step", "encoder") if i % 2 == 0 else ("encoder", "step")):
+            memory[name].append(meter(lambda: fns[name](samples))[1])
 
     voxels = np.median([len(f["voxels"]) for f in frames])
     decoder = model.bevmae_decoder
@@ -118,16 +130,16 @@ def main():
     print("| measured | median s | min s | max s | peak memory MB (median) |")
     print("|---|---|---|---|---|")
     med = {}
-    for name, rows in results.items():
-        seconds = spread([r[0] for r in rows])
-        memory = spread([r[1] for r in rows])
-        med[name] = (seconds[0], memory[0])
-        print(f"| {name} | {seconds[0]:.3f} | {seconds[1]:.3f} | {seconds[2]:.3f} | {memory[0] / 2**20:.0f} |")
+    for name in fns:
+        seconds = spread(times[name])
+        med[name] = (seconds[0], spread(memory[name])[0])
+        print(f"| {name} | {seconds[0]:.3f} | {seconds[1]:.3f} | {seconds[2]:.3f} | {med[name][1] / 2**20:.0f} |")
     overhead = med["step"][0] / med["encoder"][0]
+    paired = spread([s / e for s, e in zip(times["step"], times["encoder"])])
     mem_ratio = med["step"][1] / max(med["encoder"][1], 1)
-    print(f"overhead_ratio={overhead:.3f} peak_mem_ratio={mem_ratio:.3f} step_s={med['step'][0]:.4f} "
-          f"encoder_s={med['encoder'][0]:.4f}")
-
+    print(f"step / encoder of each timed pair: median {paired[0]:.3f}, min {paired[1]:.3f}, max {paired[2]:.3f}")
+    print(f"overhead_ratio={overhead:.3f} paired_ratio={paired[0]:.3f} peak_mem_ratio={mem_ratio:.3f} "
+          f"step_s={med['step'][0]:.4f} encoder_s={med['encoder'][0]:.4f}")
 
 if __name__ == "__main__":
     main()

@@ -358,22 +358,25 @@ def test_the_shipped_default_is_auto_and_runs_sparse_on_cpu(one_thread):
 
 
 def test_sparse_conv3x3_model_step_equals_dense(one_thread):
-    """The whole network on the tiny config: same loss and same encoder gradients with SPARSE on and off."""
+    """The whole network on the tiny config, in float64: same loss and same gradients of every parameter with
+    SPARSE on and off."""
+    from pcdet_bevmae.engine.trainer import load_data_to_device
+
     cfg = make_tiny_cfg(ratio=0.5)
     ds = ListDataset(cfg, random_scans(2, k=20, seed=19), training=True)
-    batch = batch_of(ds, [0, 1])
+    batch = load_data_to_device(collate_batch([ds[0], ds[1]]), "cpu", float_dtype=torch.float64)
     results = []
     for flag in (False, True):
         cfg.MODEL.DECODER.SPARSE = flag
-        model = build_model(validate_config(cfg), ds).train()
+        model = build_model(validate_config(cfg), ds).double().train()
         seen = dict(batch)
         ret, tb, _ = model(seen)
         assert ("spatial_features" in seen) != flag            # SPARSE reads the encoder output: no dense map
         ret["loss"].backward()
         results.append((ret["loss"].item(), {n: p.grad.clone() for n, p in model.named_parameters()}))
-    assert results[1][0] == pytest.approx(results[0][0], rel=1e-5)
+    assert results[1][0] == pytest.approx(results[0][0], rel=1e-12)
     for name, grad in results[0][1].items():
-        torch.testing.assert_close(results[1][1][name], grad, rtol=1e-3, atol=1e-6)
+        torch.testing.assert_close(results[1][1][name], grad, rtol=1e-9, atol=1e-12)
 
 
 # ---------------------------------------------------------------------------------------------- loss switches

@@ -23,7 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..engine.sync_bn import all_reduce_sum, synchronizes
+from ..engine.sync_bn import synchronizes
+from .support_batchnorm import SupportBatchNorm
 
 DECODER_TYPES = ("conv3x3", "resblock", "transformer")
 
@@ -159,10 +160,10 @@ def occupied_rows(batch_dict):
     cells = torch.stack([flat // (h * w), (flat // w) % h, flat % w], dim=1)
     if bev is not None:
         return cells, bev[cells[:, 0], :, cells[:, 1], cells[:, 2]], (b, c, h, w)
-    depth = c // encoded.features.shape[1]
-    feats = encoded.features.new_zeros(flat.numel(), depth, encoded.features.shape[1])
-    feats = feats.index_put((row[site_cell], idx[:, 1]), encoded.features)
-    return cells, feats.transpose(1, 2).reshape(flat.numel(), c), (b, c, h, w)
+    channels = encoded.features.shape[1]
+    feats = encoded.features.new_zeros(flat.numel(), channels, c // channels)
+    feats[row[site_cell], :, idx[:, 1]] = encoded.features          # [K, C, D]: channel c * D + d once flat
+    return cells, feats.view(flat.numel(), c), (b, c, h, w)
 
 
 def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
@@ -194,34 +195,18 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     table[(site[:, 0] * h + site[:, 1]) * w + site[:, 2]] = torch.arange(num_sup, device=x_occ.device)
 
     positions = b * h * w
-    if synchronizes(bn):
-        # --sync_bn: the statistics of every rank's positions together, as the synchronised BatchNorm of the
-        # dense decoder computes them
-        sums = all_reduce_sum(torch.cat([y.sum(0), y.new_tensor([float(positions)])]))
-        count = float(sums[-1])
-        mean = sums[:-1] / count
-        var = all_reduce_sum(((y - mean) ** 2).sum(0) + (positions - num_sup) * mean ** 2) / count
-    elif bn.training:
-        count = positions
-        if num_sup:
-            var_sup, mean_sup = torch.var_mean(y, dim=0, correction=0)       # over S, one fused pass
-        else:
-            var_sup = mean_sup = y.new_zeros(y.shape[1])
-        mean = mean_sup * (num_sup / count)
-        # sum over all N positions of (y - mean)^2 = |S| (var_S + (mean_S - mean)^2) + (N - |S|) mean^2
-        var = (num_sup * (var_sup + (mean_sup - mean) ** 2) + (count - num_sup) * mean ** 2) / count
-    if bn.training:
-        if bn.track_running_stats:
-            with torch.no_grad():
-                bn.num_batches_tracked.add_(1)
-                momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
-                bn.running_mean.mul_(1 - momentum).add_(momentum * mean)
-                bn.running_var.mul_(1 - momentum).add_(momentum * var * count / max(count - 1, 1))
-    else:
-        mean, var = bn.running_mean, bn.running_var
-    want = table[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]
-    y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[want]     # the extra row: conv value 0
-    out = (y_cells - mean) * torch.rsqrt(var + bn.eps) * bn.weight + bn.bias
+    rows = table[(cells[:, 0] * h + cells[:, 1]) * w + cells[:, 2]]     # num_sup: a cell outside S (conv 0)
+    if not bn.training:
+        y_cells = torch.cat([y, y.new_zeros(1, y.shape[1])])[rows]
+        return F.relu((y_cells - bn.running_mean) * torch.rsqrt(bn.running_var + bn.eps) * bn.weight + bn.bias)
+    out, mean, unbiased_var = SupportBatchNorm.apply(y, rows, bn.weight, bn.bias, positions, bn.eps,
+                                                     synchronizes(bn))
+    if bn.track_running_stats:
+        with torch.no_grad():
+            bn.num_batches_tracked.add_(1)
+            momentum = bn.momentum if bn.momentum is not None else 1.0 / float(bn.num_batches_tracked)
+            bn.running_mean.mul_(1 - momentum).add_(momentum * mean)
+            bn.running_var.mul_(1 - momentum).add_(momentum * unbiased_var)
     return F.relu(out)
 
 
