@@ -175,9 +175,9 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     Without a bias the conv is zero wherever its 3x3 neighbourhood of the input is zero. The BEV map is zero
     outside the occupied cells (the encoder output's sites), so the conv can be non-zero only on the occupied
     cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions follow
-    from the values on S and the count of zeros elsewhere:
-        mean = sum_S y / N,   var = (sum_S (y - mean)^2 + (N - |S|) mean^2) / N,
-    and the running statistics are updated as BatchNorm2d does (unbiased variance, same momentum). Dense and
+    from the values on S and the count of zeros elsewhere (models/support_batchnorm.py, which also gives the
+    analytic backward), and the running statistics are updated as BatchNorm2d does (unbiased variance, same
+    momentum). Dense and
     support evaluation give the same outputs at every cell (a requested cell outside S has conv value 0, as in
     the dense map), the same statistics, and the same gradients for the parameters and for the map at every
     occupied cell (the 3x3 neighbourhood of an occupied cell lies in S). The map's gradient at empty cells is
