@@ -43,7 +43,11 @@ OPTIMIZATION (besides OpenPCDet's keys):
     USE_AMP: False                mixed precision, as --use_amp
     AMP_DTYPE: auto               auto (fp16 + GradScaler on CUDA, bf16 on CPU) | float16 (+ GradScaler) | bfloat16
     LOSS_SCALE_FP16: 65536.0      initial GradScaler scale (fp16 only)
-                                  (`--set` takes these three in any config, although none writes them)
+    BEV_PICTURE_INTERVAL: 200     every this many iterations rank 0 writes to TensorBoard (train/bev_picture) the
+                                  BEV picture of the batch's first sample that tools/visualize.py draws: visible
+                                  points, masked cells, true and predicted points of the masked cells; 0: none.
+                                  Needs matplotlib (the viz extra); without it training goes on, with one warning
+                                  (`--set` takes these four in any config, although none writes them)
 
 The voxel-masking baseline (MODEL.NAME: VoxelMAE, method.md §5) replaces the masking step by
     NAME: voxel_mae_masking
@@ -75,12 +79,13 @@ VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "
 LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
 AMP_DEFAULTS = {"USE_AMP": False, "AMP_DTYPE": "auto", "LOSS_SCALE_FP16": 2.0 ** 16}
 AMP_DTYPE_NAMES = ("auto", "float16", "bfloat16")
+PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}
 
 FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
 COLUMNS_DATASETS = ("FolderDataset",)
 # Keys that `--set` may give although the config does not write them (the value replaces the default).
 OPTIONAL_KEYS = {"DATA_CONFIG.COLUMNS": FOLDER_DEFAULTS["COLUMNS"],
-                 **{f"OPTIMIZATION.{key}": value for key, value in AMP_DEFAULTS.items()}}
+                 **{f"OPTIMIZATION.{key}": value for key, value in {**AMP_DEFAULTS, **PICTURE_DEFAULTS}.items()}}
 
 _PREFIX = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
 _VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
@@ -286,11 +291,22 @@ def _check_amp(cfg):
         raise ConfigError(f"OPTIMIZATION.LOSS_SCALE_FP16 = {scale!r}: a positive number (65536.0)")
 
 
+def _check_bev_picture(cfg):
+    optim_cfg = cfg.setdefault("OPTIMIZATION", {})
+    for key, default in PICTURE_DEFAULTS.items():
+        optim_cfg.setdefault(key, default)
+    interval = optim_cfg.BEV_PICTURE_INTERVAL
+    if isinstance(interval, bool) or not isinstance(interval, int) or interval < 0:
+        raise ConfigError(f"OPTIMIZATION.BEV_PICTURE_INTERVAL = {interval!r}: iterations between two BEV pictures "
+                          "in TensorBoard, a whole number >= 0 (200; 0 switches them off)")
+
+
 def validate_config(cfg):
     """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
     data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
     check_point_features(data_cfg)
     _check_amp(cfg)
+    _check_bev_picture(cfg)
     model_name = model_cfg.get("NAME", "BEVMAE")
     if model_name not in MASKING_STEPS:
         raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")

@@ -211,6 +211,11 @@ def main(argv=None):
                                         last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
     scaler = torch.amp.GradScaler(device.type, init_scale=optim_cfg.LOSS_SCALE_FP16) if use_scaler else None
 
+    picture = None
+    if rank == 0 and optim_cfg.BEV_PICTURE_INTERVAL > 0:
+        from ..viz.training_picture import TrainingPicture
+        picture = TrainingPicture(cfg, optim_cfg.BEV_PICTURE_INTERVAL, logger)
+
     logger.info(f"**********************Start training {group}/{tag}({args.extra_tag})**********************")
     try:
         epoch_means, first_loss, stats = train_model(
@@ -218,7 +223,7 @@ def main(argv=None):
             tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
             max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress,
-            warmup=warmup, amp_dtype=amp_dtype)
+            warmup=warmup, amp_dtype=amp_dtype, picture=picture)
     except TrainingError as err:   # raised on every rank together; said once
         if rank == 0:
             logger.error(f"training stopped: {err}")

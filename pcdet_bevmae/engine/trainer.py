@@ -109,13 +109,15 @@ def _stop_on_data_error(error, device, epoch, it):
 
 
 def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank,
-                    tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None):
+                    tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None, picture=None):
     """One epoch; `accumulated_iter` counts loader iterations (skipped steps included), so the schedule and
-    the resume point stay those of the epoch."""
+    the resume point stay those of the epoch. `picture` (viz.training_picture.TrainingPicture) writes rank 0's
+    BEV pictures."""
     model.train()
     device_type = torch.device(device).type
     autocast = torch.autocast(device_type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
     inject = injected_nan_iterations(_rank())
+    picture = picture if rank == 0 else None
     stats = stats if stats is not None else {"steps": 0, "skipped": [], "in_a_row": 0}
     losses = []
     bar = tqdm.tqdm(total=len(loader), desc=f"epoch {epoch}", leave=True, dynamic_ncols=True,
@@ -130,7 +132,8 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
         scheduler.step(accumulated_iter, epoch)
         batch = load_data_to_device(batch, device)
         optimizer.zero_grad(set_to_none=True)
-        with autocast:
+        capture = picture.capture(model, accumulated_iter + 1) if picture is not None else nullcontext()
+        with autocast, capture:
             ret_dict, tb_dict, _ = model(batch)
             loss = ret_dict["loss"].mean()
         if accumulated_iter in inject:
@@ -174,6 +177,8 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
                 tb_log.add_scalar("train/grad_norm", float(grad_norm), accumulated_iter)
                 for key, val in tb_dict.items():
                     tb_log.add_scalar("train/" + key, val, accumulated_iter)
+            if picture is not None:
+                picture.write(tb_log, accumulated_iter)
         bar.update()
     bar.close()
     if rank == 0 and tb_log is not None:
@@ -184,7 +189,7 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
 
 def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, total_epochs,
                 start_iter, rank, tb_log, ckpt_dir, logger, ckpt_save_interval=1, max_ckpt_save_num=30,
-                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None):
+                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None, picture=None):
     """Returns the mean loss of each epoch trained in this call, the loss of its first iteration, and
     {"steps": optimizer steps taken, "skipped": iterations skipped for a non-finite loss}.
 
@@ -200,7 +205,7 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
         accumulated_iter, losses = train_one_epoch(
             model, optimizer, loader, scheduler_for_epoch(scheduler, warmup, epoch, optim_cfg), optim_cfg, device,
             accumulated_iter, epoch, rank, tb_log, logger, scaler, bad_monitor, show_bar=show_bar,
-            amp_dtype=amp_dtype, stats=stats)
+            amp_dtype=amp_dtype, stats=stats, picture=picture)
         bad_monitor.check(epoch)
         if losses and math.isnan(first_loss):
             first_loss = losses[0]

@@ -1,0 +1,175 @@
+"""The BEV picture of one masked sample: visible and masked cells, the visible points, and for the masked cells
+the true points against the predicted ones, in metres, north up.
+
+`bev_layers` turns one sample of a (collated) batch_dict into plain arrays in metres; `draw_bev` draws them
+with matplotlib, imported only when a picture is drawn (the `viz` extra). For VoxelMAE the units are the fine
+voxels' columns instead of BEV cells.
+"""
+import numpy as np
+
+EMPTY, VISIBLE, MASKED = 0, 1, 2
+COLOURS = {
+    "empty": "#ffffff",
+    "visible": "#d7d7d7",
+    "masked": "#ffd6a0",
+    "visible_points": "#5a5a5a",
+    "true_points": "#1e5ae6",
+    "pred_points": "#e11e1e",
+}
+
+
+class MissingVizExtra(ImportError):
+    pass
+
+
+def require_matplotlib():
+    try:
+        import matplotlib
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Patch
+    except ImportError as err:
+        raise MissingVizExtra(f"the BEV picture needs matplotlib ({err}); install the viz extra: "
+                              "pip install -e '.[viz]' (or pip install 'matplotlib>=3.6')") from None
+    return matplotlib, Figure, FigureCanvasAgg, Patch
+
+
+def _numpy(value):
+    if hasattr(value, "detach"):
+        value = value.detach().cpu()
+        if value.is_floating_point():
+            value = value.float()
+        value = value.numpy()
+    return np.asarray(value)
+
+
+def _rows_of_sample(batch_dict, key, index):
+    """The rows of a batch-indexed key (first column) that belong to sample `index`, and that column's mask."""
+    table = _numpy(batch_dict[key])
+    mine = table[:, 0].astype(np.int64) == index
+    return table[mine, 1:], mine
+
+
+def bev_layers(cfg, batch_dict, index=0):
+    """Sample `index` of a collated batch_dict (numpy or tensors; predictions optional) as a dict of arrays:
+    range (x0, y0, x1, y1) and unit (dx, dy) in metres, classes [H, W] (EMPTY / VISIBLE / MASKED, row 0 at y0),
+    visible_points [P, 2] (points outside masked units), true_points [T, 2], pred_points [K, 2] (empty without
+    predictions), and units ('cells' or 'voxel columns')."""
+    data = cfg.DATA_CONFIG
+    pcr = np.asarray(data.POINT_CLOUD_RANGE, dtype=np.float64)
+    steps = {s.NAME: s for s in data.DATA_PROCESSOR}
+    vsize = np.asarray(steps["transform_points_to_voxels"].VOXEL_SIZE, dtype=np.float64)
+    grid = np.round((pcr[3:6] - pcr[:3]) / vsize).astype(np.int64)
+    points, _ = _rows_of_sample(batch_dict, "points", index)
+    points = points[:, :3].astype(np.float64)
+    visible_coords, _ = _rows_of_sample(batch_dict, "voxel_coords", index)          # (z, y, x)
+    visible_coords = visible_coords.astype(np.int64)
+
+    if cfg.MODEL.NAME == "VoxelMAE":
+        step = steps["voxel_mae_masking"]
+        stride, units = 1, "voxel columns"
+        masked, mine = _rows_of_sample(batch_dict, "voxel_mask_coords", index)       # (z, y, x)
+        masked = masked.astype(np.int64)
+        masked_yx = masked[:, 1:3]
+        centres = pcr[:3] + (masked[:, ::-1] + 0.5) * vsize
+        scale = vsize
+        target_key, row_key, pred_key = "voxel_mask_points", "voxel_mask_point_voxel", "voxelmae_pred_points"
+    else:
+        step = steps["bev_mae_masking"]
+        stride, units = int(step.get("BEV_STRIDE", 8)), "cells"
+        masked_yx, mine = _rows_of_sample(batch_dict, "bev_mask_cells", index)     # (y, x)
+        masked_yx = masked_yx.astype(np.int64)
+        cell = vsize[:2] * stride
+        centres = np.column_stack([pcr[:2] + (masked_yx[:, ::-1] + 0.5) * cell,
+                                   np.full(len(masked_yx), (pcr[2] + pcr[5]) / 2)])
+        scale = np.array([cell[0], cell[1], pcr[5] - pcr[2]])
+        target_key, row_key, pred_key = "bev_mask_points", "bev_mask_point_cell", "bevmae_pred_points"
+    if step.get("COORD_TARGET", "normalized") == "absolute":
+        scale = np.ones(3)
+    unit = vsize[:2] * stride
+    shape = (-(-int(grid[1]) // stride), -(-int(grid[0]) // stride))
+    classes = np.full(shape, EMPTY, dtype=np.int8)
+    classes[visible_coords[:, 1] // stride, visible_coords[:, 2] // stride] = VISIBLE
+    classes[masked_yx[:, 0], masked_yx[:, 1]] = MASKED
+
+    point_idx = np.floor((points - pcr[:3]) / vsize).astype(np.int64)
+    inside = np.all((point_idx >= 0) & (point_idx < grid), axis=1)
+    point_idx = point_idx[inside]
+    if cfg.MODEL.NAME == "VoxelMAE":   # a point is hidden when its own voxel is masked
+        key = lambda zyx: (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]  # noqa: E731
+        hidden = np.isin(key(point_idx[:, ::-1]), key(masked))
+    else:
+        hidden = classes[point_idx[:, 1] // stride, point_idx[:, 0] // stride] == MASKED
+    visible_points = points[inside][~hidden][:, :2]
+
+    # target rows are numbered over the whole batch: renumber to this sample's masked units
+    first_row = int(np.argmax(mine)) if mine.any() else 0
+    rows = _numpy(batch_dict[row_key]).astype(np.int64)
+    own = (rows >= first_row) & (rows < first_row + len(masked_yx))
+    targets = _numpy(batch_dict[target_key])[own].astype(np.float64)
+    true_points = (centres[rows[own] - first_row] + targets * scale)[:, :2]
+    pred_points = np.zeros((0, 2))
+    if pred_key in batch_dict:
+        pred = _numpy(batch_dict[pred_key])[mine].astype(np.float64)
+        pred_points = (centres[:, None, :] + pred * scale).reshape(-1, 3)[:, :2]
+    return {"range": (pcr[0], pcr[1], pcr[3], pcr[4]), "unit": tuple(unit), "classes": classes,
+            "visible_points": visible_points, "true_points": true_points, "pred_points": pred_points,
+            "units": units}
+
+
+def draw_bev(layers, title=None, inches=8.0, dpi=120):
+    """A matplotlib Figure (not attached to pyplot) of `bev_layers(...)`: inches x inches at `dpi`."""
+    matplotlib, Figure, FigureCanvasAgg, Patch = require_matplotlib()
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
+    fig = Figure(figsize=(inches, inches), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    x0, y0, x1, y1 = layers["range"]
+    classes = layers["classes"]
+    ny, nx = classes.shape
+    cmap = ListedColormap([COLOURS["empty"], COLOURS["visible"], COLOURS["masked"]])
+    ax.imshow(classes, origin="lower", cmap=cmap, norm=BoundaryNorm([-0.5, 0.5, 1.5, 2.5], 3),
+              extent=(x0, x0 + nx * layers["unit"][0], y0, y0 + ny * layers["unit"][1]),
+              interpolation="nearest", zorder=0)
+    dots = (("visible_points", "visible points", 1.0),
+            ("true_points", "true points of masked " + layers["units"], 2.0),
+            ("pred_points", "predicted points", 2.0))
+    for key, label, size in dots:
+        xy = np.asarray(layers[key]).reshape(-1, 2)
+        ax.scatter(xy[:, 0], xy[:, 1], s=size, c=COLOURS[key], linewidths=0, label=f"{label} ({len(xy)})",
+                   gid=key, zorder=1)
+    masked = int((classes == MASKED).sum())
+    visible = int((classes == VISIBLE).sum())
+    handles = [Patch(facecolor=COLOURS["visible"], edgecolor="#999999",
+                     label=f"visible {layers['units']} ({visible})"),
+               Patch(facecolor=COLOURS["masked"], edgecolor="#999999",
+                     label=f"masked {layers['units']} ({masked})")]
+    handles += ax.get_legend_handles_labels()[0]
+    ax.legend(handles=handles, loc="upper right", fontsize=8, markerscale=4, framealpha=0.75)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if title:
+        ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def figure_rgb(fig):
+    """uint8 [H, W, 3] of a figure drawn by its Agg canvas."""
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+def save_png(fig, path):
+    """The figure as a PNG at `path`, written beside it first and renamed, so a reader never sees half a file."""
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png")
+    tmp.replace(path)
+    return path
