@@ -4,17 +4,12 @@ variant builds, runs a step and changes what it should, checked against independ
 Geometry: the conftest's tiny range (64 x 64 x 40 fine voxels of 0.1 x 0.1 x 0.15 m, 8 x 8 BEV cells of 0.8 m).
 """
 import math
-import struct
-import subprocess
-import sys
-import zlib
 from collections import defaultdict
 
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-import yaml
 from easydict import EasyDict
 
 from conftest import REPO, TINY_RANGE, make_tiny_cfg
@@ -720,92 +715,6 @@ def test_voxel_decoder_union_conv_reads_the_visible_neighbours_at_full_resolutio
         v = visible[s].tolist()
         want = torch.tensor([m[0] == v[0] and max(abs(m[d] - v[d]) for d in (1, 2, 3)) <= 1 for m in masked.tolist()])
         assert torch.equal(moved, want), (s, moved, want)
-
-
-# ---------------------------------------------------------------------------------------------- visualize
-
-def visualize_module():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("bevmae_visualize", REPO / "tools" / "visualize.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def without_base_keys(node):
-    if isinstance(node, dict):
-        return {k: without_base_keys(v) for k, v in node.items() if k != "_BASE_CONFIG_"}
-    return node
-
-
-def read_png(path):
-    data = path.read_bytes()
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, chunks = 8, []
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        kind, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[pos + 8 + length:pos + 12 + length])
-        assert crc == zlib.crc32(kind + body) & 0xFFFFFFFF
-        chunks.append((kind, body))
-        pos += 12 + length
-    assert [k for k, _ in chunks][0] == b"IHDR" and chunks[-1][0] == b"IEND"
-    width, height, depth, colour, _, _, _ = struct.unpack(">IIBBBBB", chunks[0][1])
-    assert (depth, colour) == (8, 2)
-    raw = zlib.decompress(b"".join(b for k, b in chunks if k == b"IDAT"))
-    rows = np.frombuffer(raw, np.uint8).reshape(height, 1 + 3 * width)
-    assert (rows[:, 0] == 0).all()
-    return rows[:, 1:].reshape(height, width, 3)
-
-
-@pytest.mark.parametrize("variant", ["bev", "voxel"])
-def test_visualize_writes_a_png_of_the_mask_and_the_points(variant, tmp_path, one_thread):
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
-
-    cfg = make_tiny_cfg(ratio=0.5) if variant == "bev" else tiny_voxel_cfg(ratio=0.5)
-    cfg_file = tmp_path / "tiny.yaml"
-    cfg_file.write_text(yaml.safe_dump(without_base_keys(to_plain(cfg))))
-    scan = random_scans(1, k=20, seed=17)[0]
-    np.save(tmp_path / "frame.npy", scan)
-    ds = ListDataset(cfg, [scan], training=False)
-    save_checkpoint(checkpoint_state(build_model(cfg, ds)), tmp_path / "ckpt.pth")
-    out = tmp_path / "bev.png"
-    scale = "8" if variant == "bev" else "32"
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "visualize.py"), "--ckpt", str(tmp_path / "ckpt.pth"),
-                           "--cfg_file", str(cfg_file), "--frame", str(tmp_path / "frame.npy"), "--out", str(out),
-                           "--scale", scale], capture_output=True, text=True, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    image = read_png(out)
-    side = 64 if variant == "bev" else 256          # 8 cells x 8 px: 0.1 m per pixel; voxels: 4 x 4 px each
-    assert image.shape == (side, side, 3)
-    colours = {tuple(int(v) for v in c) for c in image.reshape(-1, 3)}
-    palette = visualize_module().COLOURS
-    for name in ("masked", "visible", "true_points", "pred_points", "empty"):
-        assert palette[name] in colours, name
-    assert "masked" in proc.stdout and "predicted" in proc.stdout
-
-
-def test_visualize_render_paints_cells_by_their_mask(processor_for, process):
-    """Without predictions, each 8 x 8-pixel cell block holds its class colour and its own points only."""
-    vis = visualize_module()
-    cfg = make_tiny_cfg(ratio=0.5)
-    scan = random_scans(1, k=20, seed=18)[0]
-    sample = process(processor_for(cfg, training=False), scan, key=(0, 0, 0))
-    image, summary = vis.render(cfg, sample, {}, scale=8)
-    masked = {(int(y), int(x)) for y, x in sample["bev_mask_cells"]}
-    occupied = {(int(y // 0.8), int(x // 0.8)) for x, y in scan[:, :2]}
-    assert summary["masked"] == len(masked) == 10 and summary["visible"] == 10
-    allowed = {"masked": {"masked", "true_points"}, "visible": {"visible", "visible_points"}, "empty": {"empty"}}
-    for cy in range(8):
-        for cx in range(8):
-            block = image[64 - 8 * (cy + 1):64 - 8 * cy, 8 * cx:8 * (cx + 1)].reshape(-1, 3)
-            kind = "masked" if (cy, cx) in masked else "visible" if (cy, cx) in occupied else "empty"
-            got = {tuple(int(v) for v in c) for c in block}
-            assert got <= {vis.COLOURS[n] for n in allowed[kind]}, (cy, cx, kind)
-            assert vis.COLOURS[kind] in got
-            if kind == "masked":
-                assert vis.COLOURS["true_points"] in got
 
 
 def test_chamfer_pairs_equal_the_all_pairs_formula_with_an_empty_cell():

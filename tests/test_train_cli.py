@@ -64,6 +64,20 @@ def test_training_writes_openpcdet_checkpoints_and_resumes(tmp_path, waymo_root)
     assert load(out / "ckpt" / "checkpoint_epoch_4.pth")["it"] == state["it"] * 4 // 3
 
 
+def test_bev_pictures_in_tensorboard_every_interval(tmp_path, waymo_root):
+    """`--set OPTIMIZATION.BEV_PICTURE_INTERVAL 2` (a key the config does not write): a picture at every
+    second iteration, read back from the event file."""
+    from test_training_picture import image_events
+    from pcdet_bevmae.viz.training_picture import TB_TAG
+
+    out = tmp_path / "run"
+    run(train_cmd(out, waymo_root, epochs=1, extra_set=["OPTIMIZATION.BEV_PICTURE_INTERVAL", "2"]))
+    iterations = load(out / "ckpt" / "checkpoint_epoch_1.pth")["it"]
+    assert iterations >= 4
+    got = [(step, tag, image.width) for step, tag, image in image_events(out / "tensorboard")]
+    assert got == [(step, TB_TAG, 800) for step in range(2, iterations + 1, 2)]
+
+
 def test_truncated_newest_checkpoint_is_skipped(tmp_path, waymo_root):
     out = tmp_path / "run"
     run(train_cmd(out, waymo_root, epochs=2))
