@@ -71,7 +71,8 @@ def test_bev_pictures_in_tensorboard_every_interval(tmp_path, waymo_root):
     from pcdet_bevmae.viz.training_picture import TB_TAG
 
     out = tmp_path / "run"
-    run(train_cmd(out, waymo_root, epochs=1, extra_set=["OPTIMIZATION.BEV_PICTURE_INTERVAL", "2"]))
+    run(train_cmd(out, waymo_root, "--batch_size", "1", epochs=1,
+                  extra_set=["OPTIMIZATION.BEV_PICTURE_INTERVAL", "2"]))
     iterations = load(out / "ckpt" / "checkpoint_epoch_1.pth")["it"]
     assert iterations >= 4
     got = [(step, tag, image.width) for step, tag, image in image_events(out / "tensorboard")]
