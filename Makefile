@@ -58,7 +58,8 @@ $(VENV)/.installed-viz: $(VENV)/.installed
 
 demo: $(VENV)/.installed-viz
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA) --num_frames $(DEMO_FRAMES)
-	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo --epochs $(DEMO_EPOCHS)
+	$(PY) tools/train.py --cfg_file $(DEMO_CFG) --extra_tag demo --epochs $(DEMO_EPOCHS) \
+		--set DATA_CONFIG.DATA_PATH $(DEMO_DATA)
 	$(PY) tools/make_demo_data.py --out $(DEMO_DATA)_frame --format npy --num_frames 1 --seed 7 --quiet
 	$(PY) tools/visualize.py --ckpt $(DEMO_OUT)/ckpt/checkpoint_epoch_$(DEMO_EPOCHS).pth --cfg_file $(DEMO_CFG) \
 		--frame $(DEMO_DATA)_frame/000000.npy --out $(DEMO_OUT)/bev.png

@@ -295,7 +295,7 @@ def _check_bev_picture(cfg):
     optim_cfg = cfg.setdefault("OPTIMIZATION", {})
     for key, default in PICTURE_DEFAULTS.items():
         optim_cfg.setdefault(key, default)
-    interval = optim_cfg.BEV_PICTURE_INTERVAL
+    interval = optim_cfg["BEV_PICTURE_INTERVAL"]
     if isinstance(interval, bool) or not isinstance(interval, int) or interval < 0:
         raise ConfigError(f"OPTIMIZATION.BEV_PICTURE_INTERVAL = {interval!r}: iterations between two BEV pictures "
                           "in TensorBoard, a whole number >= 0 (200; 0 switches them off)")

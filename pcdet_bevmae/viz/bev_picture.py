@@ -96,7 +96,8 @@ def bev_layers(cfg, batch_dict, index=0):
     inside = np.all((point_idx >= 0) & (point_idx < grid), axis=1)
     point_idx = point_idx[inside]
     if cfg.MODEL.NAME == "VoxelMAE":   # a point is hidden when its own voxel is masked
-        key = lambda zyx: (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]  # noqa: E731
+        def key(zyx):
+            return (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]
         hidden = np.isin(key(point_idx[:, ::-1]), key(masked))
     else:
         hidden = classes[point_idx[:, 1] // stride, point_idx[:, 0] // stride] == MASKED
