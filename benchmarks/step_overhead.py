@@ -1,6 +1,6 @@
 """What BEV-MAE costs on top of the encoder it trains.
 
-    python benchmarks/step_overhead.py [--cfg_file CFG] [--points DIR] [--batch_size 2] [--steps 5] [--threads 2]
+    python benchmarks/step_overhead.py [--cfg_file CFG] [--points DIR] [--batch_size 2] [--steps 7] [--threads 2]
         [--memory_steps 3] [--device cpu|cuda] [--set KEY VALUE ...]
 
 In one process, after warm-up, in pairs on the same batch (the order alternating from pair to pair):
@@ -40,7 +40,7 @@ def parse_args():
     parser.add_argument("--cfg_file", default="cfgs/waymo/bevmae_pretrain.yaml")
     parser.add_argument("--points", default=None)
     parser.add_argument("--batch_size", type=int, default=2)
-    parser.add_argument("--steps", type=int, default=5, help="timed steps (at least 5 for min / median / max)")
+    parser.add_argument("--steps", type=int, default=7, help="timed pairs (at least 5 for min / median / max)")
     parser.add_argument("--memory_steps", type=int, default=3, help="calls of each measured for peak memory")
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
