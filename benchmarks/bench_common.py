@@ -6,6 +6,7 @@ min / median / max, and the peak memory of a call (RSS on CPU, allocated memory 
 import ctypes
 import os
 import time
+import weakref
 
 import numpy as np
 
@@ -142,3 +143,43 @@ class Meter:
         peak = self._read_peak()
         self._peak = max(self._peak, peak)
         return seconds, max(peak - base, 0)
+
+
+def tensor_peak(fn):
+    """Runs fn() and returns the peak bytes held at once by the tensor storages it created: on CPU the twin of
+    CUDA's max_memory_allocated growth, exact and repeatable (RSS also holds what the heap allocator keeps).
+    Every op is seen by a TorchDispatchMode (backward and spconv's index buffers included), so fn runs slower:
+    do not time the same call."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_flatten
+    import torch
+
+    class _Live(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.sizes, self.now, self.peak = {}, 0, 0
+
+        def _freed(self, key):
+            self.now -= self.sizes.pop(key, 0)
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            inputs = {t.untyped_storage().data_ptr() for t in tree_flatten((args, kwargs))[0]
+                      if isinstance(t, torch.Tensor) and t.layout == torch.strided}
+            for t in tree_flatten(out)[0]:
+                if not isinstance(t, torch.Tensor) or t.layout != torch.strided:
+                    continue
+                storage = t.untyped_storage()
+                key = storage.data_ptr()
+                if key in self.sizes or key in inputs or storage.nbytes() == 0:   # views and in-place results
+                    continue
+                self.sizes[key] = storage.nbytes()
+                self.now += storage.nbytes()
+                weakref.finalize(storage, self._freed, key)
+                self.peak = max(self.peak, self.now)
+            return out
+
+    live = _Live()
+    with live:
+        fn()
+    return live.peak

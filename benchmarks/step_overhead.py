@@ -7,11 +7,13 @@ In one process, after warm-up, in pairs on the same batch (the order alternating
 - step: a whole pre-training step on already voxelized frames: masking and targets, token VFE, encoder,
   HeightCompression (not built by the sparse decoder), decoder, loss, backward, optimizer step;
 - encoder: the same encoder's forward + backward on the same voxels (MeanVFE features, nothing masked).
-Median, min and max of the wall time of each; then, in separate calls, the median peak memory of each (RSS growth
-on CPU, max allocated on CUDA).
+Median, min and max of the wall time of each; then, in separate calls, the median peak memory of each: on CUDA
+the growth of max allocated; on CPU its twin, the peak of the tensors the call creates (exact, repeatable), and
+the process's RSS growth (which also holds what the heap allocator keeps, and scatters from run to run).
 DIR holds `.npy` / `.bin` frames (x, y, z, intensity, elongation); without it, Waymo-sized frames are generated.
-The last line is `overhead_ratio=X paired_ratio=P peak_mem_ratio=Y step_s=A encoder_s=B`: X and Y ratios of the
-medians, P the median of the pairs' step / encoder.
+The last line is `overhead_ratio=X paired_ratio=P peak_mem_ratio=Y [rss_ratio=R] step_s=A encoder_s=B`: X, Y and
+R ratios of the medians (Y of tensor / allocated memory, R of RSS growth, CPU only), P the median of the pairs'
+step / encoder.
 """
 import argparse
 import copy
@@ -23,7 +25,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread  # noqa: E402
+from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread, tensor_peak  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
@@ -113,10 +115,15 @@ def main():
         for name in (("step", "encoder") if i % 2 == 0 else ("encoder", "step")):
             times[name].append(meter.time(lambda: fns[name](samples)))
     memory = {name: [] for name in fns}
+    rss = {name: [] for name in fns}
     for i in range(args.memory_steps):
         samples = batches[i % len(batches)]
         for name in (("step", "encoder") if i % 2 == 0 else ("encoder", "step")):
-            memory[name].append(meter(lambda: fns[name](samples))[1])
+            if device.type == "cpu":
+                memory[name].append(tensor_peak(lambda: fns[name](samples)))
+                rss[name].append(meter(lambda: fns[name](samples))[1])
+            else:
+                memory[name].append(meter(lambda: fns[name](samples))[1])
 
     voxels = np.median([len(f["voxels"]) for f in frames])
     decoder = model.bevmae_decoder
@@ -127,18 +134,22 @@ def main():
     warning = load_warning()
     if warning:
         print(warning)
-    print("| measured | median s | min s | max s | peak memory MB (median) |")
-    print("|---|---|---|---|---|")
+    cpu = device.type == "cpu"
+    print("| measured | median s | min s | max s | peak tensor memory MB | peak RSS growth MB |" if cpu else
+          "| measured | median s | min s | max s | peak allocated MB |")
+    print("|---|---|---|---|---|---|" if cpu else "|---|---|---|---|---|")
     med = {}
     for name in fns:
         seconds = spread(times[name])
-        med[name] = (seconds[0], spread(memory[name])[0])
-        print(f"| {name} | {seconds[0]:.3f} | {seconds[1]:.3f} | {seconds[2]:.3f} | {med[name][1] / 2**20:.0f} |")
+        med[name] = (seconds[0], spread(memory[name])[0], spread(rss[name])[0])
+        row = f"| {name} | {seconds[0]:.3f} | {seconds[1]:.3f} | {seconds[2]:.3f} | {med[name][1] / 2**20:.0f} |"
+        print(row + (f" {med[name][2] / 2**20:.0f} |" if cpu else ""))
     overhead = med["step"][0] / med["encoder"][0]
     paired = spread([s / e for s, e in zip(times["step"], times["encoder"])])
     mem_ratio = med["step"][1] / max(med["encoder"][1], 1)
+    rss_ratio = f" rss_ratio={med['step'][2] / max(med['encoder'][2], 1):.3f}" if cpu else ""
     print(f"step / encoder of each timed pair: median {paired[0]:.3f}, min {paired[1]:.3f}, max {paired[2]:.3f}")
-    print(f"overhead_ratio={overhead:.3f} paired_ratio={paired[0]:.3f} peak_mem_ratio={mem_ratio:.3f} "
+    print(f"overhead_ratio={overhead:.3f} paired_ratio={paired[0]:.3f} peak_mem_ratio={mem_ratio:.3f}{rss_ratio} "
           f"step_s={med['step'][0]:.4f} encoder_s={med['encoder'][0]:.4f}")
 
 if __name__ == "__main__":

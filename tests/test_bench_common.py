@@ -1,0 +1,36 @@
+"""benchmarks/bench_common.py's CPU memory figure against hand-counted allocations."""
+import sys
+
+import torch
+
+from conftest import REPO
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_common import tensor_peak  # noqa: E402
+
+
+def test_tensor_peak_counts_what_is_alive_at_once():
+    kept = torch.ones(10_000)                          # exists before the call: neither it nor its views count
+
+    def fn():
+        a = torch.empty(1000, dtype=torch.float32)     # 4000 B
+        b = a.view(10, 100) * 2                        # a view adds nothing; the product 4000 B: 8000 alive
+        del a                                          # 4000
+        c = torch.zeros(250, dtype=torch.float64)      # 6000
+        c.add_(1)                                      # in place: nothing new
+        del b                                          # 2000
+        d = kept[:10].clone()                          # 2040
+        return c, d, kept[5:]
+
+    assert tensor_peak(fn) == 8000
+
+
+def test_tensor_peak_sees_backward():
+    w = torch.ones(256, 256, requires_grad=True)
+
+    def fn():
+        x = torch.ones(64, 256)                        # 64 KiB
+        (x @ w).sum().backward()                       # the product (64 KiB) is freed after the sum, then the
+                                                       # 256 KiB gradient of w, with x still alive
+
+    assert 64 * 1024 + 256 * 1024 <= tensor_peak(fn) <= 64 * 1024 + 256 * 1024 + 64
