@@ -1,8 +1,12 @@
 """Does the pre-training help? Probe a frozen encoder's BEV features with a small center-heatmap head.
 
     python tools/probe.py --cfg_file cfgs/demo/bevmae_demo.yaml --data data/demo --compare CKPT --seeds 3
+    python tools/probe.py --cfg_file CFG --data LABELLED --val_data HELDOUT --finetune --compare CKPT \
+        --train_frames 2,4,8,16,32 --seeds 5 --json sweep.json --plot sweep.png       # the encoder trains too
+    python tools/probe.py --cfg_file CFG --data LABELLED --val_data HELDOUT --finetune --random --train_frames 8 \
+        --variant NAME VARIANT_CFG CKPT [--variant ...]                               # ablations vs random init
 
-See pcdet_bevmae/probe/run.py for the protocol and `python tools/probe.py --help` for the flags.
+See pcdet_bevmae/probe/run.py (frozen) and finetune.py / study.py (--finetune) for the protocols and `python tools/probe.py --help` for the flags.
 """
 import sys
 import warnings

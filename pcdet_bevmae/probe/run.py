@@ -243,7 +243,8 @@ def build_parser():
     which.add_argument("--ckpt", default=None, help="probe the encoder of this checkpoint")
     which.add_argument("--random", action="store_true", help="probe a randomly initialised encoder")
     which.add_argument("--compare", default=None, metavar="CKPT", help="probe CKPT and random init side by side")
-    parser.add_argument("--train_frames", type=int, default=None, help="frames training the head (default: all)")
+    parser.add_argument("--train_frames", default=None,
+                        help="frames training the head (default: all); with --finetune a list, e.g. 2,4,8,16,32")
     parser.add_argument("--val_frames", type=int, default=None, help="held-out frames (default: all)")
     parser.add_argument("--val_data", default=None,
                         help="take the held-out frames from every split of this DATA_PATH instead (e.g. scenes "
@@ -261,6 +262,17 @@ def build_parser():
     parser.add_argument("--classes", default=None, help="comma-separated classes to probe (default CLASS_NAMES)")
     parser.add_argument("--cache_dir", default=None, help="keep BEV features as .npy here (default: in memory)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
+    tune = parser.add_argument_group("fine-tuning (--finetune; see pcdet_bevmae/probe/finetune.py)")
+    tune.add_argument("--finetune", action="store_true",
+                      help="train the encoder with the head (default: frozen encoder, cached features)")
+    tune.add_argument("--steps", type=int, default=60, help="optimizer steps per run, the same for every point")
+    tune.add_argument("--encoder_lr", type=float, default=None, help="encoder learning rate (default: --lr / 10)")
+    tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
+    tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
+    tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")
+    tune.add_argument("--variant", nargs=3, action="append", default=None, metavar=("NAME", "CFG", "CKPT"),
+                      help="ablations: a pre-training variant (its config and checkpoint), repeated; compared "
+                           "with each other and with random init at one --train_frames value")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
     return parser
@@ -294,6 +306,13 @@ def main(argv=None):
         raise SystemExit("--seeds and --epochs must be positive")
     cfg = load_cfg(args)
     seeds = list(range(args.seed, args.seed + args.seeds))
+    if args.finetune or args.variant:
+        return finetune_main(args, cfg, seeds)
+    if args.train_frames is not None:
+        try:
+            args.train_frames = int(args.train_frames)
+        except ValueError:
+            raise SystemExit(f"--train_frames {args.train_frames!r}: one integer (a list needs --finetune)")
     start = time.time()
     try:
         if args.val_data:
@@ -339,6 +358,32 @@ def main(argv=None):
         log(f"probe_map_difference={_stats(final['difference']['probe_map'])[0]:+.4f}")
     log(f"probe_map={_stats(rows[0][1]['probe_map'])[0]:.4f}")
     return {label: results for label, results in runs}
+
+
+def finetune_main(args, cfg, seeds):
+    from .study import run_ablations, run_sweep
+
+    if args.steps < 1 or args.warmup_steps < 0:
+        raise SystemExit("--steps must be positive and --warmup_steps not negative")
+    if args.encoder_lr is None:
+        args.encoder_lr = args.lr / 10
+    try:
+        if args.val_data:
+            args.val_data = str(resolve_data(args, cfg, args.val_data))
+        data_path = resolve_data(args, cfg)
+        if args.variant:
+            if args.compare or args.ckpt:
+                raise SystemExit("--variant takes the checkpoints itself: use it with --random")
+            variants = [(name, cfg_file, ckpt) for name, cfg_file, ckpt in args.variant]
+
+            def variant_cfg(cfg_file):
+                return load_cfg(argparse.Namespace(cfg_file=cfg_file, set_cfgs=args.set_cfgs))
+            return run_ablations(cfg, data_path, variants, args, seeds, variant_cfg)
+        if not args.compare:
+            raise SystemExit("--finetune runs the sweep with --compare CKPT (pre-trained against random init)")
+        return run_sweep(cfg, data_path, args.compare, args, seeds)
+    except (ProbeError, CheckpointError, FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"probe: {err}")
 
 
 def _jsonable(result):

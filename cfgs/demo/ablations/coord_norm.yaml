@@ -1,0 +1,9 @@
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
+# Lists replace: a variant that changes the masking step restates DATA_CONFIG.DATA_PROCESSOR.
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
+# Coordinate target only (normalized offsets), no density target.
+
+MODEL:
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 0.0

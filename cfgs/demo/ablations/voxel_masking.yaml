@@ -1,0 +1,40 @@
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
+# Lists replace: a variant that changes the masking step restates DATA_CONFIG.DATA_PROCESSOR.
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
+# The voxel-masking baseline (VoxelMAE): 70 % of the non-empty voxels removed, their points reconstructed.
+
+DATA_CONFIG:
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {
+            'train': True,
+            'test': True
+          }
+
+        - NAME: transform_points_to_voxels
+          VOXEL_SIZE: [0.2, 0.2, 0.15]
+          MAX_POINTS_PER_VOXEL: 5
+          MAX_NUMBER_OF_VOXELS: {
+            'train': 40000,
+            'test': 40000
+          }
+
+        - NAME: voxel_mae_masking
+          MASK_RATIO: 0.7
+          COORD_TARGET: normalized
+
+MODEL:
+    NAME: VoxelMAE
+    VFE:
+        NAME: MeanVFE
+        POINT_TOKEN: False
+    DECODER:
+        NAME: VoxelMAEDecoder
+        TYPE: sparse_inverse
+        NUM_PRED_POINTS: 5
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 0.0

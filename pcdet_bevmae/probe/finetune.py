@@ -1,0 +1,228 @@
+"""The fine-tuning probe: the probe's head on the encoder's BEV map, with the encoder training too.
+
+Per run (one init, one number of labelled frames, one seed s):
+
+1. the encoder (VFE + backbone_3d + HeightCompression) is built at a random init drawn from s, then, for a
+   checkpoint, its encoder weights are loaded (so a checkpoint's encoder is the same for every seed);
+2. BatchNorm statistics are re-estimated on the labelled frames (cumulative average, no gradients), the same for
+   both inits: a random init has none, a pre-trained one has those of masked inputs;
+3. the head is drawn from s (identical for both inits) and standardizes with the per-channel statistics of the
+   labelled frames' BEV maps of that pass (fixed buffers);
+4. `steps` Adam steps, the same for every number of frames: batches of `batch_size` frames in an order drawn from
+   s (a fresh permutation per pass, identical for both inits); head lr `lr`, encoder lr `encoder_lr`; both follow
+   one cosine decay to 0; the first `warmup_steps` train the head alone (the encoder runs without gradients);
+5. BatchNorm statistics are re-estimated on the labelled frames once more, the encoder goes to eval mode, and
+   the held-out frames are scored as the frozen probe scores them (`probe_map`).
+
+Nothing here reads a held-out frame before step 5.
+"""
+import math
+import time
+
+import numpy as np
+import torch
+
+from ..datasets.dataset import collate_batch
+from ..engine.trainer import load_data_to_device
+from .features import ProbeError, build_probe_model, encoder_modules, load_encoder_weights
+from .head import ProbeHead, focal_loss, offset_loss
+from .metrics import THRESHOLDS, evaluate
+from .run import predict
+
+# Two-sided 95 % quantiles of Student's t, t_{0.975, df}, df = 1..30 (beyond: the normal limit is within 2 %).
+T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
+        2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555,
+        2.0518, 2.0484, 2.0452, 2.0423)
+
+
+def t975(df):
+    if df < 1:
+        return float("nan")
+    if df <= len(T975):
+        return T975[df - 1]
+    try:
+        from scipy.stats import t
+
+        return float(t.ppf(0.975, df))
+    except ImportError:
+        return 1.95996 + 2.37 / df  # within 1e-3 of the t quantile for df > 30
+
+
+def mean_interval(values):
+    """(mean, sd, low, high): the mean over seeds and its 95 % t-interval (nan bounds for a single value)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[~np.isnan(v)]
+    if len(v) == 0:
+        return float("nan"), float("nan"), float("nan"), float("nan")
+    mean = float(v.mean())
+    if len(v) < 2:
+        return mean, 0.0, float("nan"), float("nan")
+    sd = float(v.std(ddof=1))
+    half = t975(len(v) - 1) * sd / math.sqrt(len(v))
+    return mean, sd, mean - half, mean + half
+
+
+def paired_interval(a, b):
+    """The paired difference a - b over seeds (same seed, same frames, same order): (mean, sd, low, high)."""
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape:
+        raise ValueError(f"paired values need the same seeds: {a.shape} vs {b.shape}")
+    return mean_interval(a - b)
+
+
+# ----------------------------------------------------------------------------- data
+
+class Samples:
+    """The prepared samples (voxels, coordinates) of a FrameSet, read once."""
+
+    def __init__(self, frames):
+        self.frames = frames
+        self.items = [frames.dataset[i] for i in frames.indices]
+
+    def __len__(self):
+        return len(self.items)
+
+    def batch(self, idx):
+        return load_data_to_device(collate_batch([self.items[i] for i in idx]), "cpu")
+
+
+def batch_order(num_frames, batch_size, steps, seed):
+    """`steps` batches of frame indices: passes over the frames, each a fresh permutation drawn from `seed`."""
+    gen = torch.Generator().manual_seed(int(seed))
+    stream, batches = [], []
+    per_step = min(batch_size, num_frames)
+    while len(batches) < steps:
+        if len(stream) < per_step:
+            stream += torch.randperm(num_frames, generator=gen).tolist()
+            continue
+        batches.append(stream[:per_step])
+        stream = stream[per_step:]
+    return batches
+
+
+# ----------------------------------------------------------------------------- model
+
+class FinetuneNet(torch.nn.Module):
+    def __init__(self, modules, head):
+        super().__init__()
+        self.encoder = torch.nn.ModuleList(modules)
+        self.head = head
+
+    def bev(self, batch):
+        if "voxel_masked" in batch:
+            raise ProbeError("the probe's data pipeline produced 'voxel_masked': masking must be off when probing")
+        for module in self.encoder:
+            batch = module(batch)
+        return batch["spatial_features"]
+
+    def forward(self, batch):
+        return self.head(self.bev(batch))
+
+
+def build_encoder(cfg, dataset, ckpt=None, seed=0, logger=None):
+    """The encoder modules: random init from `seed`, then the checkpoint's encoder weights if given."""
+    model = build_probe_model(cfg, dataset, seed=seed)
+    if ckpt is not None:
+        load_encoder_weights(model, ckpt, logger=logger)
+    modules = encoder_modules(model)
+    for module in modules:
+        for param in module.parameters():
+            param.requires_grad_(True)
+    return modules
+
+
+def batchnorms(modules):
+    return [m for module in modules for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+
+
+@torch.no_grad()
+def recalibrate_bn(net, samples, batch_size=2):
+    """Running BatchNorm statistics = the cumulative average over `samples` (train mode, no gradients). Returns
+    the BEV maps of that pass [N, C, H, W] (BatchNorm on each batch's statistics)."""
+    bns = batchnorms(net.encoder)
+    saved = [bn.momentum for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None
+    net.encoder.train()
+    maps = [net.bev(samples.batch(range(start, min(start + batch_size, len(samples)))))
+            for start in range(0, len(samples), batch_size)]
+    for bn, momentum in zip(bns, saved):
+        bn.momentum = momentum
+    net.encoder.eval()
+    return torch.cat(maps).float()
+
+
+@torch.no_grad()
+def encode_all(net, samples, batch_size=2):
+    net.encoder.eval()
+    maps = [net.bev(samples.batch(range(s, min(s + batch_size, len(samples)))))
+            for s in range(0, len(samples), batch_size)]
+    return torch.cat(maps).float()
+
+
+def param_groups(net, lr, encoder_lr):
+    return [{"params": list(net.head.parameters()), "lr": lr, "name": "head"},
+            {"params": [p for p in net.encoder.parameters() if p.requires_grad], "lr": encoder_lr,
+             "name": "encoder"}]
+
+
+def finetune_once(modules, train_samples, train_targets, val_samples, val_truths, grid, class_names, seed, opts,
+                  ensure_grid=None):
+    """One fine-tuning run; returns the evaluation dict (ap, mean, probe_map) plus losses and timings."""
+    start = time.time()
+    num_classes = len(class_names)
+    torch.manual_seed(seed)
+    head = ProbeHead(modules[-1].num_bev_features if hasattr(modules[-1], "num_bev_features") else 256,
+                     num_classes, hidden=opts.hidden, predict_offset=not opts.no_offset)
+    net = FinetuneNet(modules, head)
+    feats = recalibrate_bn(net, train_samples, opts.batch_size)
+    if feats.shape[1] != head.conv1.in_channels:
+        raise ProbeError(f"the encoder gives {feats.shape[1]} BEV channels, the head expects "
+                         f"{head.conv1.in_channels}")
+    if ensure_grid is not None:
+        grid, train_targets, val_truths = ensure_grid(tuple(feats.shape[-2:]))
+    head.set_normalization(feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3)))
+    del feats
+    heat = torch.from_numpy(np.stack([t.heatmap for t in train_targets]))
+    groups = param_groups(net, opts.lr, opts.encoder_lr)
+    optimizer = torch.optim.Adam(groups)
+    base = [g["lr"] for g in optimizer.param_groups]
+    order = batch_order(len(train_samples), opts.batch_size, opts.steps, seed)
+    losses = []
+    net.train()
+    for step, idx in enumerate(order):
+        warm = step < opts.warmup_steps
+        decay = 0.5 * (1 + math.cos(math.pi * step / max(len(order), 1)))
+        for g, lr in zip(optimizer.param_groups, base):
+            g["lr"] = lr * decay
+        batch = train_samples.batch(idx)
+        if warm:
+            with torch.no_grad():
+                bev = net.bev(batch)
+        else:
+            bev = net.bev(batch)
+        logits, offset = net.head(bev)
+        centers = [np.column_stack([np.full(len(train_targets[i].centers), b), train_targets[i].centers])
+                   for b, i in enumerate(idx)]
+        centers = torch.from_numpy(np.concatenate(centers).astype(np.int64)).reshape(-1, 4)
+        offsets = torch.from_numpy(np.concatenate([train_targets[i].offsets for i in idx])).reshape(-1, 2)
+        loss = focal_loss(logits, heat[idx], len(centers))
+        if offset is not None:
+            loss = loss + offset_loss(offset, centers, offsets, len(centers))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
+        optimizer.step()
+        losses.append(float(loss.item()))
+    recalibrate_bn(net, train_samples, opts.batch_size)
+    net.eval()
+    train_seconds = time.time() - start
+    val_feats = encode_all(net, val_samples, opts.batch_size)
+    result = evaluate(predict(net.head, val_feats, grid, top_k=opts.top_k), val_truths, class_names, THRESHOLDS)
+    n = max(1, min(5, len(losses) // 5))
+    result["loss_first"] = float(np.mean(losses[:n]))
+    result["loss_last"] = float(np.mean(losses[-n:]))
+    result["train_seconds"] = train_seconds
+    result["seconds"] = time.time() - start
+    return result

@@ -1,0 +1,311 @@
+"""`tools/probe.py --finetune`: the label-efficiency sweep and the ablations, fine-tuning the encoder.
+
+Sweep (`--compare CKPT --train_frames 2,4,8`): for every number of labelled frames n and seed s, a fine-tuning
+run from the checkpoint and one from random init with the same frames, head init, batch order and schedule
+(finetune.py). The held-out frames are the same for every n. Per n: each init's mean over seeds and the paired
+difference (pre-trained minus random, per seed) with its 95 % t-interval over seeds.
+
+Ablations (`--variant NAME CFG CKPT ...`, one n): every variant's checkpoint and random init under the same
+protocol; each variant against random init, and the paper's comparisons (ABLATIONS) as paired differences with
+their intervals, beside the sign the paper's tables give.
+"""
+import copy
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .features import ProbeError
+from .finetune import Samples, build_encoder, finetune_once, mean_interval, paired_interval
+from .run import ProbeSetup, frame_targets, log, truths_of
+from .targets import BEV_STRIDE, BevGrid
+
+# The paper's ablations (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels): (comparison,
+# variant a, variant b, paper's mAP of a, of b, note). a - b > 0 in the paper for every row.
+ABLATIONS = (
+    ("point token on - off", "full", "no_token", 66.70, 66.49, "Table 4"),
+    ("BEV masking - voxel masking", "full", "voxel_masking", 66.70, 66.63, "Table 6"),
+    ("coord. normalized - absolute (no density)", "coord_norm", "coord_abs", 66.20, 65.66, "Table 4"),
+    ("with - without density", "full", "coord_norm", 66.70, 66.20, "Table 4"),
+    ("mask ratio 0.7 - 0.5", "full", "ratio_0.5", 66.70, 66.45, "Table 7"),
+    ("mask ratio 0.7 - 0.9", "full", "ratio_0.9", 66.70, 66.52, "Table 7 has 80 %, not 90 %: its 80 % row"),
+)
+PAPER_FULL, PAPER_NONE = 66.70, 65.60
+
+
+def parse_frames(text):
+    """'2,4,8' -> [2, 4, 8]; None -> [None] (all train frames)."""
+    if text is None:
+        return [None]
+    try:
+        values = [int(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        raise ProbeError(f"--train_frames {text!r}: give integers, e.g. 2,4,8")
+    if not values or min(values) < 1:
+        raise ProbeError(f"--train_frames {text!r}: positive integers")
+    return values
+
+
+class FinetuneSetup:
+    """Frames, samples and targets of one config for every number of labelled frames."""
+
+    def __init__(self, cfg, data_path, opts, points):
+        self.cfg, self.opts = cfg, opts
+        self.setups = {}
+        for n in points:
+            o = copy.copy(opts)
+            o.train_frames = n
+            self.setups[n] = ProbeSetup(cfg, data_path, o)
+        first = self.setups[points[0]]
+        self.class_names, self.grid = first.class_names, first.grid
+        self.val_samples = Samples(first.val)
+        self.val_ids = [first.val.frame_id(k) for k in range(len(first.val))]
+        self.train_samples = {n: Samples(s.train) for n, s in self.setups.items()}
+        for n, s in self.setups.items():
+            if [s.val.frame_id(k) for k in range(len(s.val))] != self.val_ids:
+                raise ProbeError("the held-out frames differ between points")
+
+    def ensure_grid(self, n):
+        setup = self.setups[n]
+
+        def check(shape):
+            if shape != (setup.grid.height, setup.grid.width):
+                ds = setup.train.dataset
+                setup.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, BEV_STRIDE, shape=shape)
+                setup.train_targets = frame_targets(setup.train, setup.grid, setup.class_names,
+                                                    self.opts.min_radius, self.opts.min_points)
+                setup.val_targets = frame_targets(setup.val, setup.grid, setup.class_names, self.opts.min_radius,
+                                                  self.opts.min_points)
+                setup.val_truths = truths_of(setup.val_targets, len(setup.class_names))
+            return setup.grid, setup.train_targets, setup.val_truths
+        return check
+
+    def run(self, n, seed, ckpt=None):
+        setup = self.setups[n]
+        modules = build_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
+        result = finetune_once(modules, self.train_samples[n], setup.train_targets, self.val_samples,
+                               setup.val_truths, setup.grid, self.class_names, seed, self.opts,
+                               ensure_grid=self.ensure_grid(n))
+        result.update(train_frames=len(setup.train), seed=seed,
+                      train_frame_ids=[setup.train.frame_id(k) for k in range(len(setup.train))])
+        return result
+
+
+def _record(result, init, label=None):
+    out = {"init": init, "train_frames": result["train_frames"], "seed": result["seed"],
+           "probe_map": result["probe_map"],
+           "ap": {name: {str(t): v for t, v in aps.items()} for name, aps in result["ap"].items()},
+           "mean": {str(t): v for t, v in result["mean"].items()},
+           "loss_first": result["loss_first"], "loss_last": result["loss_last"],
+           "seconds": round(result["seconds"], 2), "train_frame_ids": result["train_frame_ids"]}
+    if label is not None:
+        out["variant"] = label
+    return out
+
+
+def class_map(record, name):
+    aps = [v for v in record["ap"][name].values()]
+    return float(np.mean(aps)) if not any(v is None or np.isnan(v) for v in aps) else float("nan")
+
+
+def _nanmean(values):
+    values = np.asarray(values, dtype=np.float64)
+    values = values[~np.isnan(values)]
+    return float(values.mean()) if len(values) else float("nan")
+
+
+def _fmt(mean, sd):
+    return f"{mean:.3f} ± {sd:.3f}"
+
+
+def _fmt_ci(mean, low, high):
+    return f"{mean:+.3f} [{low:+.3f}, {high:+.3f}]"
+
+
+# ----------------------------------------------------------------------------- sweep
+
+def sweep_table(records, points, seeds, class_names):
+    rows = []
+    head = (f"{'frames':>6s}  {'pre-trained':>15s}  {'random':>15s}  {'difference [95 % CI]':>26s}  {'wins':>5s}  "
+            + "  ".join(f"{'d ' + name:>11s}" for name in class_names))
+    rows.append(head)
+    rows.append("-" * len(head))
+    summary = []
+    for n in points:
+        pre = {r["seed"]: r for r in records if r["init"] == "pretrained" and r["point"] == n}
+        rnd = {r["seed"]: r for r in records if r["init"] == "random" and r["point"] == n}
+        a = [pre[s]["probe_map"] for s in seeds]
+        b = [rnd[s]["probe_map"] for s in seeds]
+        pm, psd, plo, phi = mean_interval(a)
+        rm, rsd, rlo, rhi = mean_interval(b)
+        dm, dsd, dlo, dhi = paired_interval(a, b)
+        wins = sum(x > y for x, y in zip(a, b))
+        per_class = [_nanmean([class_map(pre[s], c) - class_map(rnd[s], c) for s in seeds]) for c in class_names]
+        frames = pre[seeds[0]]["train_frames"]
+        rows.append(f"{frames:>6d}  {_fmt(pm, psd):>15s}  {_fmt(rm, rsd):>15s}  {_fmt_ci(dm, dlo, dhi):>26s}  "
+                    f"{f'{wins}/{len(seeds)}':>5s}  " + "  ".join(f"{v:>+11.3f}" for v in per_class))
+        summary.append({"train_frames": frames, "pretrained": [pm, psd, plo, phi], "random": [rm, rsd, rlo, rhi],
+                        "difference": [dm, dsd, dlo, dhi], "wins": wins,
+                        "class_difference": dict(zip(class_names, per_class))})
+    rows.append(f"probe_map (mean of AP@1m and AP@2m over classes), mean ± sd over seeds {list(seeds)}; difference = "
+                "pre-trained - random paired by seed, 95 % t-interval; wins = seeds where pre-trained is higher; "
+                "d CLASS = mean paired difference of that class's (AP@1m + AP@2m) / 2")
+    return "\n".join(rows), summary
+
+
+def plot_sweep(summary, path, title):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [s["train_frames"] for s in summary]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for key, color, label in (("pretrained", "tab:blue", "BEV-MAE pre-trained"), ("random", "tab:orange",
+                                                                                   "random init")):
+        mean = [s[key][0] for s in summary]
+        ax.plot(x, mean, "o-", color=color, label=label)
+        ax.fill_between(x, [s[key][2] for s in summary], [s[key][3] for s in summary], color=color, alpha=0.2)
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(x, [str(v) for v in x])
+    ax.set_xlabel("labelled frames (fine-tuning)")
+    ax.set_ylabel("probe_map on held-out frames")
+    ax.set_title("fine-tuned: mean over seeds, 95 % interval")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    d = [s["difference"] for s in summary]
+    bx.axhline(0, color="black", lw=0.8)
+    bx.plot(x, [v[0] for v in d], "o-", color="tab:green", label="pre-trained - random (paired)")
+    bx.fill_between(x, [v[2] for v in d], [v[3] for v in d], color="tab:green", alpha=0.2, label="95 % interval")
+    bx.set_xscale("log", base=2)
+    bx.set_xticks(x, [str(v) for v in x])
+    bx.set_xlabel("labelled frames (fine-tuning)")
+    bx.set_ylabel("probe_map difference")
+    bx.set_title("paired difference")
+    bx.grid(alpha=0.3)
+    bx.legend()
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_sweep(cfg, data_path, ckpt, opts, seeds):
+    points = parse_frames(opts.train_frames)
+    setup = FinetuneSetup(cfg, data_path, opts, points)
+    first = setup.setups[points[0]]
+    log(f"fine-tune sweep: labelled frames from {first.data_cfg.DATA_PATH} ({[len(s.train) for s in setup.setups.values()]} "
+        f"of {len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
+        f"{setup.grid.height} x {setup.grid.width}; {opts.steps} steps of {opts.batch_size} frames, head lr {opts.lr}, "
+        f"encoder lr {opts.encoder_lr}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
+    records = []
+    start = time.time()
+    for n in points:
+        for seed in seeds:
+            for init, path in (("pretrained", ckpt), ("random", None)):
+                r = _record(setup.run(n, seed, ckpt=path), init)
+                r["point"] = n
+                records.append(r)
+                log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} probe_map {r['probe_map']:.4f} "
+                    f"(loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, {r['seconds']:.0f} s)")
+    table, summary = sweep_table(records, points, seeds, setup.class_names)
+    log("")
+    log(table)
+    seconds = time.time() - start
+    log(f"time: {seconds:.0f} s for {len(records)} fine-tuning runs")
+    payload = {"kind": "finetune_sweep", "ckpt": ckpt, "seeds": seeds, "held_out_frames": setup.val_ids,
+               "args": vars(opts), "summary": summary, "runs": records, "seconds": seconds}
+    if opts.json:
+        Path(opts.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+        log(f"wrote {opts.json}")
+    if opts.plot:
+        plot_sweep(summary, opts.plot, f"{len(seeds)} seeds per point; {len(setup.val_samples)} held-out frames; "
+                                       f"{opts.steps} steps per run; checkpoint {Path(ckpt).name}")
+        log(f"wrote {opts.plot}")
+    return payload
+
+
+# ----------------------------------------------------------------------------- ablations
+
+def ablation_table(records, variants, seeds):
+    by = {}
+    for r in records:
+        by.setdefault(r["variant"], {})[r["seed"]] = r["probe_map"]
+    values = {name: [by[name][s] for s in seeds] for name in by}
+    lines = []
+    head = f"{'variant':<16s}  {'probe_map':>15s}  {'- random [95 % CI]':>26s}  {'wins':>5s}"
+    lines.append(head)
+    lines.append("-" * len(head))
+    summary = {"variants": {}, "comparisons": []}
+    for name in list(variants) + ["random"]:
+        m, sd, lo, hi = mean_interval(values[name])
+        row = f"{name:<16s}  {_fmt(m, sd):>15s}"
+        entry = {"probe_map": [m, sd, lo, hi]}
+        if name != "random":
+            dm, dsd, dlo, dhi = paired_interval(values[name], values["random"])
+            wins = sum(x > y for x, y in zip(values[name], values["random"]))
+            row += f"  {_fmt_ci(dm, dlo, dhi):>26s}  {f'{wins}/{len(seeds)}':>5s}"
+            entry["minus_random"] = [dm, dsd, dlo, dhi]
+        lines.append(row)
+        summary["variants"][name] = entry
+    lines.append("")
+    head = f"{'comparison (a - b)':<42s}  {'paper L2 mAP a - b':>20s}  {'here [95 % CI]':>26s}  direction"
+    lines.append(head)
+    lines.append("-" * len(head))
+    extra = [("pre-training (full) - none", "full", "random", PAPER_FULL, PAPER_NONE, "Table 4")]
+    for label, a, b, pa, pb, note in list(ABLATIONS) + extra:
+        if a not in values or b not in values:
+            continue
+        dm, dsd, dlo, dhi = paired_interval(values[a], values[b])
+        paper = pa - pb
+        agree = dm != 0 and (dm > 0) == (paper > 0)
+        sure = dlo > 0 or dhi < 0
+        verdict = ("no difference" if dm == 0 else "agrees" if agree else "opposite") + (
+            " (interval excludes 0)" if sure else " (interval spans 0)")
+        lines.append(f"{label:<42s}  {f'{paper:+.2f} ({pa:.2f}/{pb:.2f})':>20s}  {_fmt_ci(dm, dlo, dhi):>26s}  "
+                     f"{verdict}")
+        summary["comparisons"].append({"comparison": label, "a": a, "b": b, "paper": [pa, pb, note],
+                                       "here": [dm, dsd, dlo, dhi], "agrees": bool(agree),
+                                       "interval_excludes_zero": bool(sure)})
+    lines.append(f"probe_map after fine-tuning, mean ± sd over seeds {list(seeds)}; differences paired by seed with "
+                 "95 % t-intervals; paper: Waymo L2 mAP at 20 % of the labels (Tables 4, 6, 7; 90 % against its 80 % "
+                 "row)")
+    return "\n".join(lines), summary
+
+
+def run_ablations(base_cfg, data_path, variants, opts, seeds, load_cfg):
+    """variants: [(name, cfg_file, ckpt)]; random init is built from `base_cfg`."""
+    points = parse_frames(opts.train_frames)
+    if len(points) != 1:
+        raise ProbeError("--variant: give one --train_frames value (the ablations run at one point)")
+    n = points[0]
+    setups = {"random": FinetuneSetup(base_cfg, data_path, opts, points)}
+    for name, cfg_file, _ in variants:
+        setups[name] = FinetuneSetup(load_cfg(cfg_file), data_path, opts, points)
+        if setups[name].val_ids != setups["random"].val_ids:
+            raise ProbeError(f"variant {name}: other held-out frames")
+    log(f"ablations: {len(setups['random'].train_samples[n])} labelled frames, {len(setups['random'].val_samples)} "
+        f"held-out frames, {opts.steps} steps, seeds {seeds}, variants {[v[0] for v in variants]} + random")
+    records = []
+    start = time.time()
+    for seed in seeds:
+        for name, _, ckpt in list(variants) + [("random", None, None)]:
+            r = _record(setups[name].run(n, seed, ckpt=ckpt), "random" if ckpt is None else "pretrained", name)
+            records.append(r)
+            log(f"  seed {seed} {name:<14s} probe_map {r['probe_map']:.4f} ({r['seconds']:.0f} s)")
+    table, summary = ablation_table(records, [v[0] for v in variants], seeds)
+    log("")
+    log(table)
+    seconds = time.time() - start
+    log(f"time: {seconds:.0f} s for {len(records)} fine-tuning runs")
+    payload = {"kind": "finetune_ablations", "variants": [list(v) for v in variants], "seeds": seeds,
+               "held_out_frames": setups["random"].val_ids, "args": vars(opts), "summary": summary,
+               "runs": records, "seconds": seconds}
+    if opts.json:
+        Path(opts.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+        log(f"wrote {opts.json}")
+    return payload

@@ -1,0 +1,201 @@
+"""The fine-tuning probe (`tools/probe.py --finetune`): intervals, batch order, the encoder's training, and a
+reduced sweep and ablation run through the command line (a smoke test of the machinery, not of the result).
+
+Expected values are worked out by hand in the comments.
+"""
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import REPO
+from easydict import EasyDict
+from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401  (fixture)
+
+from pcdet_bevmae.probe import finetune, study
+
+DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
+
+
+# ----------------------------------------------------------------------------- intervals
+
+def test_paired_interval_by_hand():
+    # Differences 0.1, 0.2, 0.3: mean 0.2, sd sqrt((0.01 + 0 + 0.01) / 2) = 0.1; t_{0.975, 2} = 4.3027, so the
+    # half-width is 4.3027 * 0.1 / sqrt(3) = 0.248417.
+    mean, sd, low, high = finetune.paired_interval([0.5, 0.6, 0.7], [0.4, 0.4, 0.4])
+    assert mean == pytest.approx(0.2) and sd == pytest.approx(0.1)
+    assert low == pytest.approx(0.2 - 0.248417, abs=1e-5) and high == pytest.approx(0.2 + 0.248417, abs=1e-5)
+    # Five seeds, differences 1, 2, 3, 4, 5: mean 3, sd sqrt(10 / 4) = 1.5811; t_{0.975, 4} = 2.7764,
+    # half-width 2.7764 * 1.5811 / sqrt(5) = 1.9632.
+    mean, sd, low, high = finetune.paired_interval([2, 3, 4, 5, 6], [1, 1, 1, 1, 1])
+    assert (mean, round(sd, 4)) == (3.0, 1.5811)
+    assert (round(low, 3), round(high, 3)) == (1.037, 4.963)
+    # Pairing matters: the same values unpaired would not give a zero-width interval.
+    mean, sd, low, high = finetune.paired_interval([0.3, 0.5, 0.7], [0.2, 0.4, 0.6])
+    assert sd == pytest.approx(0.0, abs=1e-12) and low == pytest.approx(0.1) and high == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        finetune.paired_interval([1, 2], [1, 2, 3])
+    assert math.isnan(finetune.mean_interval([0.4])[2])
+
+
+def test_t_quantiles_match_scipy():
+    stats = pytest.importorskip("scipy.stats")
+    for df in range(1, 41):
+        assert finetune.t975(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-3)
+
+
+# ----------------------------------------------------------------------------- batch order
+
+def test_batch_order_is_a_function_of_the_seed():
+    a = finetune.batch_order(5, 2, steps=7, seed=3)
+    assert a == finetune.batch_order(5, 2, steps=7, seed=3)
+    assert a != finetune.batch_order(5, 2, steps=7, seed=4)
+    assert len(a) == 7 and all(len(b) == 2 for b in a)
+    flat = [i for b in a for i in b]
+    assert sorted(flat[:5]) == [0, 1, 2, 3, 4]  # the first pass holds every frame once
+    assert finetune.batch_order(2, 4, steps=3, seed=0)[0] in ([0, 1], [1, 0])  # batch capped at the frames
+
+
+# ----------------------------------------------------------------------------- the encoder trains
+
+def _ft_opts(**kw):
+    base = dict(classes=None, train_frames=2, val_frames=2, val_data=None, min_radius=1, min_points=1,
+                lr=1e-3, encoder_lr=1e-4, batch_size=2, hidden=8, no_offset=False, top_k=10, steps=2,
+                warmup_steps=0, grad_clip=10.0)
+    base.update(kw)
+    return EasyDict(base)
+
+
+def _setup(tiny_scenes, **kw):  # noqa: F811
+    return study.FinetuneSetup(_demo_cfg(tiny_scenes), tiny_scenes, _ft_opts(**kw), [2])
+
+
+def test_encoder_receives_gradients_with_its_own_lr(tiny_scenes, one_thread):  # noqa: F811
+    setup = _setup(tiny_scenes)
+    inner = setup.setups[2]
+    modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+    net = finetune.FinetuneNet(modules, finetune.ProbeHead(256, 3, hidden=8))
+    groups = finetune.param_groups(net, lr=1e-3, encoder_lr=1e-4)
+    assert [g["name"] for g in groups] == ["head", "encoder"] and [g["lr"] for g in groups] == [1e-3, 1e-4]
+    names = {id(p): n for n, p in net.named_parameters()}
+    assert all(names[id(p)].startswith("encoder.") for p in groups[1]["params"])
+    assert sum(p.numel() for p in groups[1]["params"]) > 100_000  # the sparse backbone is in it
+
+    net.train()
+    logits, _ = net(setup.train_samples[2].batch([0, 1]))
+    logits.sum().backward()
+    conv_input = [p for n, p in net.named_parameters() if n.startswith("encoder.1.") and p.dim() > 1][0]
+    assert conv_input.grad is not None and conv_input.grad.abs().sum() > 0
+
+    # One run changes the encoder's weights from the checkpoint's; a warm-up that covers every step does not.
+    before = {k: v.clone() for k, v in net.encoder.state_dict().items() if "running" not in k and "num_batches"
+              not in k}
+    finetune.finetune_once(modules, setup.train_samples[2], inner.train_targets, setup.val_samples,
+                           inner.val_truths, inner.grid, inner.class_names, 0, _ft_opts(steps=2))
+    after = net.encoder.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before), "fine-tuning left the encoder as it was"
+
+    modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+    before = {k: v.clone() for k, v in torch.nn.ModuleList(modules).state_dict().items()
+              if "running" not in k and "num_batches" not in k}
+    finetune.finetune_once(modules, setup.train_samples[2], inner.train_targets, setup.val_samples,
+                           inner.val_truths, inner.grid, inner.class_names, 0, _ft_opts(steps=2, warmup_steps=2))
+    after = torch.nn.ModuleList(modules).state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before), "head-only warm-up changed encoder weights"
+
+
+def test_both_inits_see_the_same_batches(tiny_scenes, tmp_path, monkeypatch, one_thread):  # noqa: F811
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+
+    setup = _setup(tiny_scenes)
+    ckpt = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(finetune.build_probe_model(setup.cfg, setup.setups[2].train.dataset,
+                                                                 seed=5)), ckpt)
+    seen = []
+    original = finetune.Samples.batch
+
+    def recording(self, idx):
+        seen.append((id(self), list(idx)))
+        return original(self, idx)
+
+    monkeypatch.setattr(finetune.Samples, "batch", recording)
+    runs = {}
+    for label, path in (("pretrained", str(ckpt)), ("random", None)):
+        seen.clear()
+        runs[label] = setup.run(2, seed=1, ckpt=path)
+        runs[label + "_batches"] = list(seen)
+    assert runs["pretrained_batches"] == runs["random_batches"]
+    assert runs["pretrained"]["train_frame_ids"] == runs["random"]["train_frame_ids"]
+
+
+# ----------------------------------------------------------------------------- the command line
+
+def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noqa: F811
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.probe import run
+
+    setup = _setup(tiny_scenes)
+    ckpt = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(finetune.build_probe_model(setup.cfg, setup.setups[2].train.dataset,
+                                                                 seed=5)), ckpt)
+    common = ["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--finetune", "--seeds", "2", "--steps", "2",
+              "--batch_size", "2", "--hidden", "8"]
+    tail = ["--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)]
+    run.main(common + ["--compare", str(ckpt), "--train_frames", "1,2", "--json", str(tmp_path / "sweep.json"),
+                       "--plot", str(tmp_path / "sweep.png")] + tail)
+    out = capsys.readouterr().out
+    assert "difference [95 % CI]" in out
+    payload = json.loads((tmp_path / "sweep.json").read_text())
+    assert len(payload["runs"]) == 2 * 2 * 2 and [s["train_frames"] for s in payload["summary"]] == [1, 2]
+    assert len({tuple(r["train_frame_ids"]) for r in payload["runs"] if r["point"] == 1}) == 1
+    assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+
+    run.main(common + ["--random", "--train_frames", "2", "--json", str(tmp_path / "abl.json"),
+                       "--variant", "full", DEMO_CFG, str(ckpt), "--variant", "no_token",
+                       str(REPO / "cfgs" / "demo" / "ablations" / "no_token.yaml"), str(ckpt)] + tail)
+    out = capsys.readouterr().out
+    assert "point token on - off" in out and "pre-training (full) - none" in out
+    payload = json.loads((tmp_path / "abl.json").read_text())
+    assert sorted({r["variant"] for r in payload["runs"]}) == ["full", "no_token", "random"]
+
+    with pytest.raises(SystemExit):  # a list of points is for --finetune only
+        run.main(["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--random", "--train_frames", "1,2"] + tail)
+
+
+def test_ablation_configs_load_and_differ_from_the_demo_config_as_named():
+    import argparse
+
+    from pcdet_bevmae.probe.run import load_cfg
+
+    def cfg(name):
+        return load_cfg(argparse.Namespace(cfg_file=str(REPO / "cfgs" / "demo" / "ablations" / f"{name}.yaml"),
+                                           set_cfgs=None))
+
+    def masking(c):
+        return c.DATA_CONFIG.DATA_PROCESSOR[-1]
+
+    base = load_cfg(argparse.Namespace(cfg_file=DEMO_CFG, set_cfgs=None))
+    assert masking(base).MASK_RATIO == 0.7 and base.MODEL.VFE.POINT_TOKEN is True
+    assert cfg("no_token").MODEL.VFE.POINT_TOKEN is False
+    assert cfg("coord_norm").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_norm")).COORD_TARGET == "normalized"
+    assert cfg("coord_abs").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_abs")).COORD_TARGET == "absolute"
+    assert masking(cfg("ratio_0.5")).MASK_RATIO == 0.5 and masking(cfg("ratio_0.9")).MASK_RATIO == 0.9
+    voxel = cfg("voxel_masking")
+    assert voxel.MODEL.NAME == "VoxelMAE" and masking(voxel).NAME == "voxel_mae_masking"
+    for name in ("no_token", "coord_norm", "coord_abs", "ratio_0.5", "ratio_0.9", "voxel_masking"):
+        c = cfg(name)
+        assert c.DATA_CONFIG.POINT_CLOUD_RANGE == base.DATA_CONFIG.POINT_CLOUD_RANGE
+        assert c.DATA_CONFIG.DATA_PROCESSOR[2].VOXEL_SIZE == base.DATA_CONFIG.DATA_PROCESSOR[2].VOXEL_SIZE
+    assert {a[1] for a in study.ABLATIONS} | {a[2] for a in study.ABLATIONS} == {
+        "full", "no_token", "voxel_masking", "coord_norm", "coord_abs", "ratio_0.5", "ratio_0.9"}
+    assert all(pa > pb for _, _, _, pa, pb, _ in study.ABLATIONS)  # the paper's rows all favour a
+
+
+def test_parse_frames():
+    assert study.parse_frames("2,4,8") == [2, 4, 8] and study.parse_frames(None) == [None]
+    with pytest.raises(Exception):
+        study.parse_frames("2,x")
+    with pytest.raises(Exception):
+        study.parse_frames("0")
+    assert np.isnan(study.class_map({"ap": {"Cyclist": {"1.0": float("nan"), "2.0": 0.5}}}, "Cyclist"))
