@@ -135,11 +135,7 @@ class Meter:
         else:
             reset_peak_rss()
             base = proc_status_bytes("VmRSS")
-        start = time.perf_counter()
-        fn()
-        if self.cuda:
-            torch.cuda.synchronize(self.device)
-        seconds = time.perf_counter() - start
+        seconds = self.time(fn)
         peak = self._read_peak()
         self._peak = max(self._peak, peak)
         return seconds, max(peak - base, 0)
