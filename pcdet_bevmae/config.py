@@ -7,7 +7,10 @@
   the repo root and from `tools/` alike (and OpenPCDet's stock configs find theirs under OpenPCDet/tools),
   while OpenPCDet's own `cfg_from_yaml_file`, started from the repo root, loads the same files.
 - `--set A.B.C VALUE ...` overrides existing keys with literal values (and sets the optional keys listed in
-  schema.OPTIONAL_KEYS, e.g. DATA_CONFIG.COLUMNS, which configs need not write).
+  defaults.OPTIONAL_KEYS, e.g. DATA_CONFIG.COLUMNS, which configs need not write).
+- `project_root`: the one rule for the folder that relative paths of a config resolve from.
+
+Tools load a config through `schema.load_config` (load, `--set`, validate).
 """
 import ast
 from pathlib import Path
@@ -15,9 +18,26 @@ from pathlib import Path
 import yaml
 from easydict import EasyDict
 
+from .defaults import OPTIONAL_KEYS
+
+CHECKOUT_ROOT = Path(__file__).resolve().parents[1]
+
 
 class ConfigError(ValueError):
     """A config value is wrong; the message names the key, the value and the fix."""
+
+
+def project_root(cfg_file=None):
+    """The folder relative paths of a config resolve from (DATA_PATH, OpenPCDet's `_BASE_CONFIG_`): the folder
+    holding `cfg_file`'s `cfgs/` tree (OpenPCDet/tools for stock configs, the checkout for ours); for a config
+    outside any `cfgs/` tree, the working directory; with no config, this checkout (whose `cfgs/` holds the
+    package's own configs)."""
+    if cfg_file is None:
+        return CHECKOUT_ROOT
+    parts = Path(cfg_file).resolve().parts
+    if "cfgs" in parts[:-1]:
+        return Path(*parts[:len(parts) - 2 - parts[-2::-1].index("cfgs")])
+    return Path.cwd()
 
 
 def _resolve_base(base, including_file):
@@ -96,8 +116,6 @@ def cfg_from_list(cfg_list, config):
             node = node[part]
         leaf = parts[-1]
         if leaf not in node:
-            from .schema import OPTIONAL_KEYS  # schema imports this module
-
             if key not in OPTIONAL_KEYS:
                 raise ConfigError(f"--set {key}: no such key (--set only overrides keys the config already has, "
                                   f"and {sorted(OPTIONAL_KEYS)})")

@@ -1,91 +1,11 @@
-"""Every config key BEV-MAE adds, with its default and meaning, and the checks run when a config loads.
-
-Masking step (an entry of DATA_CONFIG.DATA_PROCESSOR, after transform_points_to_voxels):
-    NAME: bev_mae_masking
-    MASK_RATIO: 0.7               fraction of each sample's non-empty BEV cells that is masked, in (0, 1)
-    BEV_STRIDE: 8                 fine voxels per BEV cell side; must equal the encoder's BEV stride (8)
-    CELL_SIZE: [0.8, 0.8]         optional; if given it must equal BEV_STRIDE * VOXEL_SIZE[:2]
-    COORD_TARGET: normalized      normalized (offsets / cell size) | absolute (metres)
-    DENSITY_TARGET: occupied_volume   occupied_volume | official | num_points
-
-Point columns (DATA_CONFIG):
-    COLUMNS: None                 FolderDataset only: the names of each file's columns, in order, e.g. x,y,z,intensity
-                                  (a list, or one comma-separated string: `--set DATA_CONFIG.COLUMNS x,y,z,intensity`
-                                  works with every config although none writes the key). It must hold x, y, z. It
-                                  becomes POINT_FEATURE_ENCODING.src_feature_list, and used_feature_list keeps the
-                                  config's features that are among the columns, in the config's order (so a 4-column
-                                  folder with a 5-feature config trains a 4-channel encoder; see
-                                  tools/check_transfer.py). In a CombinedDataset source it names that source's
-                                  columns, which must hold every shared feature.
-    SUFFIXES: ['.bin', '.npy']    FolderDataset: the file endings read (searched recursively)
-
-MODEL (NAME: BEVMAE):
-    VFE.NAME: PointTokenVFE       MeanVFE features; masked voxels get the learnable token
-    VFE.POINT_TOKEN: True         False drops masked voxels from the encoder input instead
-    VFE.TOKEN_DIM                 optional; if given it must equal the number of point features
-    BACKBONE_3D.NAME              VoxelResBackBone8x | VoxelBackBone8x (stock, untouched); USE_BIAS as OpenPCDet
-    MAP_TO_BEV.NAME: HeightCompression, NUM_BEV_FEATURES: 256
-    DECODER.NAME: BEVMAEDecoder
-    DECODER.TYPE: conv3x3         conv3x3 (3x3 conv + BN + ReLU) | resblock (two 3x3 convs + BN, residual) |
-                                  transformer (windowed multi-head self-attention + MLP)
-    DECODER.NUM_PRED_POINTS: 20   points predicted per masked cell
-    DECODER.SPARSE: auto          conv3x3: compute the conv and its BatchNorm on the cells next to non-empty cells
-                                  only (same values, statistics and gradients as the dense conv, less work):
-                                  True | False | auto (sparse on CPU, where it measures faster; dense on CUDA
-                                  until benchmarks/gpu.sh has measured both); other decoder types: dense
-    DECODER.WINDOW_SIZE: 8        transformer: cells per side of an attention window
-    DECODER.NUM_HEADS: 8          transformer: attention heads; must divide NUM_BEV_FEATURES
-    DECODER.MLP_RATIO: 4.0        transformer: MLP hidden width / NUM_BEV_FEATURES
-    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 1.0   weights of the Chamfer and density terms; 0 switches a term off
-                                  (its head is not built, its loss not computed); not both 0
-
-OPTIMIZATION (besides OpenPCDet's keys):
-    USE_AMP: False                mixed precision, as --use_amp
-    AMP_DTYPE: auto               auto (fp16 + GradScaler on CUDA, bf16 on CPU) | float16 (+ GradScaler) | bfloat16
-    LOSS_SCALE_FP16: 65536.0      initial GradScaler scale (fp16 only)
-    BEV_PICTURE_INTERVAL: 200     every this many iterations rank 0 writes to TensorBoard (train/bev_picture) the
-                                  BEV picture of the batch's first sample that tools/visualize.py draws: visible
-                                  points, masked cells, true and predicted points of the masked cells; 0: none.
-                                  Needs matplotlib (the viz extra); without it training goes on, with one warning
-                                  (`--set` takes these four in any config, although none writes them)
-
-The voxel-masking baseline (MODEL.NAME: VoxelMAE, method.md §5) replaces the masking step by
-    NAME: voxel_mae_masking
-    MASK_RATIO: 0.7               fraction of each sample's non-empty fine voxels that is masked (removed), in (0, 1)
-    COORD_TARGET: normalized      normalized (offsets to the voxel centre / voxel size) | absolute (metres)
-and uses
-    VFE.NAME: MeanVFE             (or PointTokenVFE with POINT_TOKEN: False; there is no token)
-    DECODER.NAME: VoxelMAEDecoder, DECODER.TYPE: sparse_inverse, DECODER.NUM_PRED_POINTS: 5 per masked voxel
-    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 0  (Chamfer only; there is no density target)
-    MAP_TO_BEV                    not used (no BEV map is built); it may stay in the config
-"""
-from .config import ConfigError
-
-ENCODER_STRIDES = {"VoxelBackBone8x": 8, "VoxelResBackBone8x": 8}
-VFE_NAMES = ("MeanVFE", "PointTokenVFE")
-DECODER_TYPES = ("conv3x3", "resblock", "transformer")
-MASKING_STEPS = {"BEVMAE": "bev_mae_masking", "VoxelMAE": "voxel_mae_masking"}
-
-MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "BEV_STRIDE": 8, "COORD_TARGET": "normalized",
-                    "DENSITY_TARGET": "occupied_volume"}
-MASKING_KEYS = set(MASKING_DEFAULTS) | {"NAME", "CELL_SIZE"}
-VFE_KEYS = {"NAME", "POINT_TOKEN", "TOKEN_DIM"}
-DECODER_DEFAULTS = {"NAME": "BEVMAEDecoder", "TYPE": "conv3x3", "NUM_PRED_POINTS": 20, "SPARSE": "auto"}
-DECODER_KEYS = set(DECODER_DEFAULTS) | {"WINDOW_SIZE", "NUM_HEADS", "MLP_RATIO"}
-TRANSFORMER_DEFAULTS = {"WINDOW_SIZE": 8, "NUM_HEADS": 8, "MLP_RATIO": 4.0}
-VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
-VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
-VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "NUM_PRED_POINTS": 5}
-LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
-AMP_DEFAULTS = {"USE_AMP": False, "AMP_DTYPE": "auto", "LOSS_SCALE_FP16": 2.0 ** 16}
-AMP_DTYPE_NAMES = ("auto", "float16", "bfloat16")
-PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}
-
-FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
-COLUMNS_DATASETS = ("FolderDataset",)
-# Keys that `--set` may give although the config does not write them (the value replaces the default).
-OPTIONAL_KEYS = {"DATA_CONFIG.COLUMNS": FOLDER_DEFAULTS["COLUMNS"],
-                 **{f"OPTIMIZATION.{key}": value for key, value in {**AMP_DEFAULTS, **PICTURE_DEFAULTS}.items()}}
+"""Checks run when a config loads: every key of defaults.py against its allowed values, defaults filled in, and
+the cross-checks between the data and model sections. `load_config` is the one entry point of the tools."""
+from .config import ConfigError, cfg_from_list, cfg_from_yaml_file
+from .defaults import (AMP_DEFAULTS, AMP_DTYPE_NAMES, COLUMNS_DATASETS, COORD_TARGETS, DECODER_DEFAULTS,
+                       DECODER_KEYS, DECODER_TYPES, DENSITY_TARGETS, ENCODER_STRIDES, FOLDER_DEFAULTS, LOSS_DEFAULTS,
+                       MASKING_DEFAULTS, MASKING_KEYS, MASKING_STEPS, PICTURE_DEFAULTS,
+                       TRANSFORMER_DEFAULTS, VFE_DEFAULTS, VFE_KEYS, VFE_NAMES, VOXEL_DECODER_DEFAULTS,
+                       VOXEL_MASKING_DEFAULTS, VOXEL_MASKING_KEYS)
 
 _PREFIX = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
 _VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
@@ -94,7 +14,7 @@ _VOXEL_PREFIX = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
 def _unknown(section, keys, allowed):
     extra = sorted(set(keys) - set(allowed))
     if extra:
-        raise ConfigError(f"{section}: unknown key(s) {extra}; allowed: {sorted(allowed)} (see pcdet_bevmae/schema.py)")
+        raise ConfigError(f"{section}: unknown key(s) {extra}; allowed: {sorted(allowed)} (see pcdet_bevmae/defaults.py)")
 
 
 def _check_ratio(prefix, ratio):
@@ -108,8 +28,6 @@ def _positive_int(key, value, hint):
 
 
 def validate_voxel_masking_step(config):
-    from .processor.voxel_masking import COORD_TARGETS
-
     _unknown(_VOXEL_PREFIX, config.keys(), VOXEL_MASKING_KEYS)
     for key, default in VOXEL_MASKING_DEFAULTS.items():
         config.setdefault(key, default)
@@ -119,8 +37,6 @@ def validate_voxel_masking_step(config):
 
 
 def validate_masking_step(config):
-    from .processor.bev_masking import COORD_TARGETS, DENSITY_TARGETS
-
     _unknown(_PREFIX, config.keys(), MASKING_KEYS)
     for key, default in MASKING_DEFAULTS.items():
         config.setdefault(key, default)
@@ -379,3 +295,22 @@ def _validate_voxel_mae(cfg, masking):
     if loss.W_DENSITY != 0:
         raise ConfigError(f"MODEL.LOSS.W_DENSITY = {loss.W_DENSITY}: VoxelMAE has no density target; set W_DENSITY: 0")
     return cfg
+
+
+def load_config(cfg_file, set_cfgs=None, validate=True):
+    """The config of `cfg_file` with `--set` pairs applied and, with `validate`, checked and completed by
+    validate_config (a BEV-MAE / VoxelMAE pre-training config). Raises ConfigError."""
+    cfg = cfg_from_yaml_file(cfg_file)
+    if set_cfgs:
+        cfg_from_list(list(set_cfgs), cfg)
+    if validate:
+        validate_config(cfg)
+    return cfg
+
+
+def load_config_or_exit(cfg_file, set_cfgs=None, validate=True):
+    """load_config for command-line tools: a ConfigError ends the program with a message naming the file."""
+    try:
+        return load_config(cfg_file, set_cfgs, validate)
+    except ConfigError as err:
+        raise SystemExit(f"config error in {cfg_file}: {err}")

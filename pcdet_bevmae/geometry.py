@@ -1,0 +1,127 @@
+"""The grid geometry every part shares: the voxel grid of a point-cloud range, the BEV cells of the encoder
+stride, and the target coordinates of masked points and their inverse.
+
+- A point lies in the voxel floor((p - min) / v), computed in float32 as spconv's voxelizer assigns points.
+- The voxel grid has round((max - min) / v) voxels per axis (OpenPCDet's DataProcessor rule).
+- A BEV cell is `stride` x `stride` voxels (the encoder's BEV stride, 8 for the stock encoders); the cell grid
+  is ceil(grid / stride) per side, the size of the encoder's BEV map (three stride-2 padded convs).
+- Targets are offsets of a point to the centre of its cell (or fine voxel, for VoxelMAE), divided by a per-axis
+  scale: the cell size and the range's height (`normalized`), the voxel size (VoxelMAE `normalized`), or 1
+  (`absolute`, metres). A cell's centre height is the middle of the range.
+"""
+from dataclasses import dataclass
+
+import numpy as np
+
+GRID_STEPS = ("transform_points_to_voxels", "transform_points_to_voxels_placeholder", "calculate_grid_size")
+
+
+class GeometryError(ValueError):
+    """A data config that gives no voxel grid; the message says what is missing."""
+
+
+def voxel_grid_size(point_cloud_range, voxel_size):
+    """int64 [3] voxels per axis (x, y, z)."""
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    vsize = np.asarray(voxel_size, dtype=np.float32)
+    return np.round((pcr[3:6] - pcr[0:3]) / vsize).astype(np.int64)
+
+
+def voxel_size_of(data_cfg):
+    """VOXEL_SIZE of a DATA_CONFIG: the last grid step of DATA_PROCESSOR wins, as in OpenPCDet."""
+    voxel_size = None
+    for step in data_cfg.get("DATA_PROCESSOR", []) or []:
+        if step.get("NAME") in GRID_STEPS:
+            voxel_size = step.VOXEL_SIZE
+    if voxel_size is None:
+        raise GeometryError("DATA_CONFIG.DATA_PROCESSOR has no transform_points_to_voxels step: cannot size the "
+                            "encoder's grid")
+    return voxel_size
+
+
+def grid_of(data_cfg):
+    """(point_cloud_range float32 [6], voxel_size, grid_size int64 [3]) as OpenPCDet's DataProcessor sets them."""
+    pcr = np.array(data_cfg.POINT_CLOUD_RANGE, dtype=np.float32)
+    voxel_size = voxel_size_of(data_cfg)
+    return pcr, voxel_size, voxel_grid_size(pcr, voxel_size)
+
+
+def point_voxel_indices(points, voxel_size, point_cloud_range):
+    """(ix, iy, iz) int64 [P, 3] of each point's voxel, whether it is inside the grid, and the grid size."""
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    vsize = np.asarray(voxel_size, dtype=np.float32)
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+    idx = np.floor((xyz - pcr[:3]) / vsize).astype(np.int64)
+    grid = voxel_grid_size(pcr, vsize)
+    inside = np.all((idx >= 0) & (idx < grid), axis=1)
+    return idx, inside, grid
+
+
+def cells_per_side(grid_size, stride):
+    """(W, H) BEV cells of `stride` voxels along x and y: ceil(grid / stride)."""
+    return -(-int(grid_size[0]) // stride), -(-int(grid_size[1]) // stride)
+
+
+@dataclass(frozen=True)
+class BevCells:
+    """The BEV cells of a voxel grid: `stride` x `stride` voxels each, row index y, column index x."""
+    point_cloud_range: np.ndarray   # float32 [6]
+    voxel_size: np.ndarray          # float32 [3]
+    stride: int
+
+    @classmethod
+    def of(cls, point_cloud_range, voxel_size, stride):
+        return cls(np.asarray(point_cloud_range, dtype=np.float32), np.asarray(voxel_size, dtype=np.float32),
+                   int(stride))
+
+    @property
+    def grid_size(self):
+        return voxel_grid_size(self.point_cloud_range, self.voxel_size)
+
+    @property
+    def shape(self):
+        """(H, W): rows along y, columns along x, as the encoder's BEV map."""
+        width, height = cells_per_side(self.grid_size, self.stride)
+        return height, width
+
+    @property
+    def cell_size(self):
+        """float32 [2] (dx, dy) in metres."""
+        return self.voxel_size[:2] * self.stride
+
+    def centres(self, cell_y, cell_x, dtype=np.float32):
+        """[M, 3] centres of cells (x, y, and the middle of the range's height)."""
+        pcr, cell = self.point_cloud_range, self.cell_size
+        cell_x, cell_y = np.asarray(cell_x), np.asarray(cell_y)
+        return np.stack([pcr[0] + (cell_x + 0.5) * cell[0], pcr[1] + (cell_y + 0.5) * cell[1],
+                         np.full(cell_x.shape, (pcr[2] + pcr[5]) / 2)], axis=-1).astype(dtype)
+
+    def target_scale(self, coord_target, dtype=np.float32):
+        """Per-axis divisor of a point's offset to its cell centre: cell size and range height, or 1."""
+        pcr = self.point_cloud_range
+        return target_scale(coord_target, [self.cell_size[0], self.cell_size[1], pcr[5] - pcr[2]], dtype)
+
+
+def voxel_centres(voxel_zyx, voxel_size, point_cloud_range, dtype=np.float64):
+    """[M, 3] (x, y, z) centres of fine voxels given as (z, y, x) indices."""
+    vsize = np.asarray(voxel_size, dtype=np.float64)
+    pcr = np.asarray(point_cloud_range, dtype=np.float64)
+    xyz = np.asarray(voxel_zyx, dtype=np.float64).reshape(-1, 3)[:, ::-1]
+    return (pcr[:3] + (xyz + 0.5) * vsize).astype(dtype)
+
+
+def target_scale(coord_target, normalized_scale, dtype=np.float32):
+    """Ones for COORD_TARGET absolute (metres), else `normalized_scale` (the schema checks the name)."""
+    if coord_target == "absolute":
+        return np.ones(3, dtype=dtype)
+    return np.asarray(normalized_scale, dtype=dtype)
+
+
+def to_target(points_xyz, centres, scale):
+    """Target coordinates of points (offsets to their centres, divided by scale)."""
+    return (np.asarray(points_xyz) - centres) / scale
+
+
+def from_target(targets, centres, scale):
+    """Metric points of target coordinates: the inverse of `to_target`."""
+    return np.asarray(centres) + np.asarray(targets) * scale
