@@ -89,12 +89,17 @@ class BevCells:
         """float32 [2] (dx, dy) in metres."""
         return self.voxel_size[:2] * self.stride
 
+    @property
+    def centre_height(self):
+        """The z of every cell centre: the middle of the range's height (float32)."""
+        return (self.point_cloud_range[2] + self.point_cloud_range[5]) / 2
+
     def centres(self, cell_y, cell_x, dtype=np.float32):
-        """[M, 3] centres of cells (x, y, and the middle of the range's height)."""
+        """[M, 3] centres (x, y, centre_height) of the cells (cell_y[i], cell_x[i])."""
         pcr, cell = self.point_cloud_range, self.cell_size
         cell_x, cell_y = np.asarray(cell_x), np.asarray(cell_y)
         return np.stack([pcr[0] + (cell_x + 0.5) * cell[0], pcr[1] + (cell_y + 0.5) * cell[1],
-                         np.full(cell_x.shape, (pcr[2] + pcr[5]) / 2)], axis=-1).astype(dtype)
+                         np.full(cell_x.shape, self.centre_height)], axis=-1).astype(dtype)
 
     def target_scale(self, coord_target, dtype=np.float32):
         """Per-axis divisor of a point's offset to its cell centre: cell size and range height, or 1."""

@@ -82,7 +82,8 @@ def _check_encoder(model_cfg):
     return encoder
 
 
-def _check_loss(model_cfg):
+def check_loss(model_cfg):
+    """MODEL.LOSS checked, its defaults filled in (in place); returns it."""
     loss = model_cfg.setdefault("LOSS", {})
     _unknown("MODEL.LOSS", loss.keys(), set(LOSS_DEFAULTS))
     for key, default in LOSS_DEFAULTS.items():
@@ -92,7 +93,38 @@ def _check_loss(model_cfg):
     return loss
 
 
-def _check_bev_decoder(decoder, num_bev_features):
+def check_vfe(vfe):
+    """MODEL.VFE checked, PointTokenVFE's defaults filled in (in place); returns it."""
+    _unknown("MODEL.VFE", vfe.keys(), VFE_KEYS)
+    if vfe.NAME not in VFE_NAMES:
+        raise ConfigError(f"MODEL.VFE.NAME = {vfe.NAME!r}: use one of {list(VFE_NAMES)}")
+    if vfe.NAME == "PointTokenVFE":
+        for key, default in VFE_DEFAULTS.items():
+            vfe.setdefault(key, default)
+        if not isinstance(vfe.POINT_TOKEN, bool):
+            raise ConfigError(f"MODEL.VFE.POINT_TOKEN = {vfe.POINT_TOKEN!r}: True or False")
+    return vfe
+
+
+def check_voxel_decoder(decoder):
+    """MODEL.DECODER of VoxelMAE checked, its defaults filled in (in place); returns it."""
+    # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it (auto or off).
+    if decoder.get("SPARSE", False) is True:
+        raise ConfigError("MODEL.DECODER.SPARSE: only the BEV conv3x3 decoder has a sparse form; set it False for "
+                          "VoxelMAE")
+    decoder.pop("SPARSE", None)
+    _unknown("MODEL.DECODER", decoder.keys(), set(VOXEL_DECODER_DEFAULTS))
+    for key, default in VOXEL_DECODER_DEFAULTS.items():
+        decoder.setdefault(key, default)
+    if decoder.NAME != "VoxelMAEDecoder" or decoder.TYPE != "sparse_inverse":
+        raise ConfigError(f"MODEL.DECODER = {decoder.NAME}/{decoder.TYPE}: VoxelMAE uses NAME: VoxelMAEDecoder, "
+                          "TYPE: sparse_inverse")
+    _positive_int("MODEL.DECODER.NUM_PRED_POINTS", decoder.NUM_PRED_POINTS, "5 per masked voxel")
+    return decoder
+
+
+def check_bev_decoder(decoder, num_bev_features):
+    """MODEL.DECODER of BEVMAE checked, its defaults filled in (in place); returns it."""
     _unknown("MODEL.DECODER", decoder.keys(), DECODER_KEYS)
     for key, default in DECODER_DEFAULTS.items():
         decoder.setdefault(key, default)
@@ -121,6 +153,7 @@ def _check_bev_decoder(decoder, num_bev_features):
         ratio = decoder.MLP_RATIO
         if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or ratio <= 0:
             raise ConfigError(f"MODEL.DECODER.MLP_RATIO = {ratio!r}: a positive number (4.0)")
+    return decoder
 
 
 def parse_columns(value, where="DATA_CONFIG.COLUMNS"):
@@ -245,10 +278,7 @@ def validate_config(cfg):
                               f"{masking.BEV_STRIDE} x {list(voxel_size[:2])} = {expected_cell}; set CELL_SIZE: "
                               f"{expected_cell} or remove it")
 
-    vfe = model_cfg.VFE
-    _unknown("MODEL.VFE", vfe.keys(), VFE_KEYS)
-    if vfe.NAME not in VFE_NAMES:
-        raise ConfigError(f"MODEL.VFE.NAME = {vfe.NAME!r}: use one of {list(VFE_NAMES)}")
+    vfe = check_vfe(model_cfg.VFE)
     num_features = len(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)
     if "TOKEN_DIM" in vfe and vfe.TOKEN_DIM != num_features:
         raise ConfigError(f"MODEL.VFE.TOKEN_DIM = {vfe.TOKEN_DIM}: the token replaces voxel features, so its width "
@@ -257,8 +287,8 @@ def validate_config(cfg):
                           "or remove it")
 
     num_bev_features = int(model_cfg.get("MAP_TO_BEV", {}).get("NUM_BEV_FEATURES", 256))
-    _check_bev_decoder(model_cfg.setdefault("DECODER", {}), num_bev_features)
-    loss = _check_loss(model_cfg)
+    check_bev_decoder(model_cfg.setdefault("DECODER", {}), num_bev_features)
+    loss = check_loss(model_cfg)
     if loss.W_COORD == 0 and loss.W_DENSITY == 0:
         raise ConfigError("MODEL.LOSS: W_COORD and W_DENSITY are both 0; nothing would be learned")
     return cfg
@@ -268,27 +298,12 @@ def _validate_voxel_mae(cfg, masking):
     model_cfg = cfg.MODEL
     validate_voxel_masking_step(masking)
     _check_encoder(model_cfg)
-    vfe = model_cfg.VFE
-    _unknown("MODEL.VFE", vfe.keys(), VFE_KEYS)
-    if vfe.NAME not in VFE_NAMES:
-        raise ConfigError(f"MODEL.VFE.NAME = {vfe.NAME!r}: use one of {list(VFE_NAMES)}")
-    if vfe.NAME == "PointTokenVFE" and vfe.get("POINT_TOKEN", True):
+    vfe = check_vfe(model_cfg.VFE)
+    if vfe.NAME == "PointTokenVFE" and vfe.POINT_TOKEN:
         raise ConfigError("MODEL.VFE: VoxelMAE removes masked voxels from the input, so a point token would never be "
                           "used; set VFE.NAME: MeanVFE (or POINT_TOKEN: False)")
-    decoder = model_cfg.setdefault("DECODER", {})
-    # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it (auto or off).
-    if decoder.get("SPARSE", False) is True:
-        raise ConfigError("MODEL.DECODER.SPARSE: only the BEV conv3x3 decoder has a sparse form; set it False for "
-                          "VoxelMAE")
-    decoder.pop("SPARSE", None)
-    _unknown("MODEL.DECODER", decoder.keys(), set(VOXEL_DECODER_DEFAULTS))
-    for key, default in VOXEL_DECODER_DEFAULTS.items():
-        decoder.setdefault(key, default)
-    if decoder.NAME != "VoxelMAEDecoder" or decoder.TYPE != "sparse_inverse":
-        raise ConfigError(f"MODEL.DECODER = {decoder.NAME}/{decoder.TYPE}: VoxelMAE uses NAME: VoxelMAEDecoder, "
-                          "TYPE: sparse_inverse")
-    _positive_int("MODEL.DECODER.NUM_PRED_POINTS", decoder.NUM_PRED_POINTS, "5 per masked voxel")
-    loss = _check_loss(model_cfg)
+    check_voxel_decoder(model_cfg.setdefault("DECODER", {}))
+    loss = check_loss(model_cfg)
     if loss.W_COORD <= 0:
         raise ConfigError(f"MODEL.LOSS.W_COORD = {loss.W_COORD}: VoxelMAE learns from the Chamfer term only; "
                           "set it > 0")

@@ -54,12 +54,11 @@ def _one_frame_dataset(cfg, frame, seed):
 def main(argv=None):
     import torch
 
-    from pcdet_bevmae.config import ConfigError, cfg_from_list, cfg_from_yaml_file
     from pcdet_bevmae.datasets.dataset import collate_batch
     from pcdet_bevmae.engine.checkpoint import load_checkpoint, load_model_state
     from pcdet_bevmae.engine.trainer import load_data_to_device
     from pcdet_bevmae.models import build_network
-    from pcdet_bevmae.schema import validate_config
+    from pcdet_bevmae.schema import load_config_or_exit
     from pcdet_bevmae.viz.bev_picture import (MASKED, VISIBLE, MissingVizExtra, bev_layers, draw_bev,
                                              require_matplotlib, save_png)
 
@@ -68,13 +67,7 @@ def main(argv=None):
         require_matplotlib()
     except MissingVizExtra as err:
         raise SystemExit(f"tools/visualize.py: {err}")
-    try:
-        cfg = cfg_from_yaml_file(args.cfg_file)
-        if args.set_cfgs:
-            cfg_from_list(args.set_cfgs, cfg)
-        validate_config(cfg)
-    except ConfigError as err:
-        raise SystemExit(f"config error in {args.cfg_file}: {err}")
+    cfg = load_config_or_exit(args.cfg_file, args.set_cfgs)
     dataset = _one_frame_dataset(cfg, args.frame, args.seed)
     batch = collate_batch([dataset[(0, 0)]])
     model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)

@@ -3,6 +3,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
+from ..schema import check_loss
 from .losses import density_loss, masked_chamfer
 
 
@@ -25,9 +26,8 @@ class BEVMAE(nn.Module):
         self.dataset = dataset
         self.class_names = getattr(dataset, "class_names", None)
         self.register_buffer("global_step", torch.LongTensor(1).zero_())
-        loss_cfg = model_cfg.get("LOSS", {})
-        self.w_coord = float(loss_cfg.get("W_COORD", 1.0))
-        self.w_density = float(loss_cfg.get("W_DENSITY", 1.0))
+        loss_cfg = check_loss(model_cfg)
+        self.w_coord, self.w_density = float(loss_cfg.W_COORD), float(loss_cfg.W_DENSITY)
         self.module_list = self.build_networks()
 
     def update_global_step(self):

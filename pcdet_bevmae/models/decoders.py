@@ -24,9 +24,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..engine.sync_bn import synchronizes
+from ..schema import check_bev_decoder
 from .support_batchnorm import SupportBatchNorm
-
-DECODER_TYPES = ("conv3x3", "resblock", "transformer")
 
 
 class ResBlock(nn.Module):
@@ -215,10 +214,9 @@ class BEVMAEDecoder(nn.Module):
 
     def __init__(self, model_cfg, input_channels, predict_coords=True, predict_density=True, **kwargs):
         super().__init__()
-        self.model_cfg = model_cfg
-        self.num_pred_points = model_cfg.get("NUM_PRED_POINTS", 20)
-        self.decoder_type = model_cfg.get("TYPE", "conv3x3")
-        self.sparse = model_cfg.get("SPARSE", "auto")
+        self.model_cfg = check_bev_decoder(model_cfg, input_channels)
+        self.num_pred_points, self.decoder_type = model_cfg.NUM_PRED_POINTS, model_cfg.TYPE
+        self.sparse = model_cfg.SPARSE
         if self.decoder_type == "conv3x3":
             self.blocks = nn.Sequential(
                 nn.Conv2d(input_channels, input_channels, 3, padding=1, bias=False),
@@ -229,13 +227,8 @@ class BEVMAEDecoder(nn.Module):
         elif self.decoder_type == "resblock":
             self.blocks = ResBlock(input_channels)
         elif self.decoder_type == "transformer":
-            self.blocks = WindowTransformerBlock(input_channels, window_size=int(model_cfg.get("WINDOW_SIZE", 8)),
-                                                 num_heads=int(model_cfg.get("NUM_HEADS", 8)),
-                                                 mlp_ratio=float(model_cfg.get("MLP_RATIO", 4.0)))
-        else:
-            raise ValueError(f"MODEL.DECODER.TYPE {self.decoder_type!r}: use one of {list(DECODER_TYPES)}")
-        if self.sparse is True and self.decoder_type != "conv3x3":
-            raise ValueError("MODEL.DECODER.SPARSE applies to TYPE conv3x3 only")
+            self.blocks = WindowTransformerBlock(input_channels, window_size=int(model_cfg.WINDOW_SIZE),
+                                                 num_heads=int(model_cfg.NUM_HEADS), mlp_ratio=float(model_cfg.MLP_RATIO))
         if not (predict_coords or predict_density):
             raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None

@@ -2,6 +2,8 @@
 import torch
 import torch.nn as nn
 
+from ..schema import check_vfe
+
 
 class MeanVFE(nn.Module):
     """Mean of the points of each voxel (all raw columns); no parameters."""
@@ -39,7 +41,7 @@ class PointTokenVFE(MeanVFE):
 
     def __init__(self, model_cfg, num_point_features, **kwargs):
         super().__init__(model_cfg, num_point_features, **kwargs)
-        self.use_token = model_cfg.get("POINT_TOKEN", True)
+        self.use_token = check_vfe(model_cfg).POINT_TOKEN
         if self.use_token:
             self.bevmae_token = PointToken(num_point_features)
 

@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file
+from ..config import project_root
+from ..defaults import ENCODER_STRIDES
 from ..engine.checkpoint import CheckpointError
 from .features import (ProbeError, build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_encoder_weights, open_frames, probe_data_config)
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
-from .targets import BEV_STRIDE, BevGrid, build_targets
+from .targets import BevGrid, build_targets
 
 
 def log(message):
@@ -110,11 +111,8 @@ class ProbeSetup:
         self.class_names = list(opts.classes.split(",")) if opts.classes else list(cfg.CLASS_NAMES)
         self.data_cfg = probe_data_config(cfg.DATA_CONFIG, data_path)
         self.train, self.val = open_frames(self.data_cfg, opts.train_frames, opts.val_frames, opts.val_data)
-        ds = self.train.dataset
-        self.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, BEV_STRIDE)
-        self.train_targets = frame_targets(self.train, self.grid, self.class_names, opts.min_radius, opts.min_points)
-        self.val_targets = frame_targets(self.val, self.grid, self.class_names, opts.min_radius, opts.min_points)
-        self.val_truths = truths_of(self.val_targets, len(self.class_names))
+        self.stride = ENCODER_STRIDES[cfg.MODEL.BACKBONE_3D.NAME]
+        self.fit_grid(None)
         self.counts = {name: (int(sum((t.centers[:, 0] == c).sum() for t in self.train_targets)),
                               int(sum((t.centers[:, 0] == c).sum() for t in self.val_targets)))
                        for c, name in enumerate(self.class_names)}
@@ -139,14 +137,18 @@ class ProbeSetup:
         val = extract_features(modules, self.val, self.opts.cache_dir, key)
         self.feature_seconds += time.time() - start
         if train.shape[-2:] != (self.grid.height, self.grid.width):
-            self.grid = BevGrid.from_range(self.train.dataset.point_cloud_range, self.train.dataset.voxel_size,
-                                           BEV_STRIDE, shape=tuple(train.shape[-2:]))
-            self.train_targets = frame_targets(self.train, self.grid, self.class_names, self.opts.min_radius,
-                                               self.opts.min_points)
-            self.val_targets = frame_targets(self.val, self.grid, self.class_names, self.opts.min_radius,
-                                             self.opts.min_points)
-            self.val_truths = truths_of(self.val_targets, len(self.class_names))
+            self.fit_grid(tuple(train.shape[-2:]))
         return train, val
+
+    def fit_grid(self, shape):
+        """The grid (of `shape` (H, W) as the encoder's map has it, else geometry's) and the targets on it."""
+        ds = self.train.dataset
+        self.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, self.stride, shape=shape)
+        self.train_targets = frame_targets(self.train, self.grid, self.class_names, self.opts.min_radius,
+                                           self.opts.min_points)
+        self.val_targets = frame_targets(self.val, self.grid, self.class_names, self.opts.min_radius,
+                                         self.opts.min_points)
+        self.val_truths = truths_of(self.val_targets, len(self.class_names))
 
     def probe(self, train_feats, val_feats, seed):
         start = time.time()
@@ -279,23 +281,13 @@ def build_parser():
 
 
 def load_cfg(args):
-    from ..schema import validate_config
+    from ..schema import load_config_or_exit
 
-    try:
-        cfg = cfg_from_yaml_file(args.cfg_file)
-        if args.set_cfgs:
-            cfg_from_list(args.set_cfgs, cfg)
-        if cfg.MODEL.get("NAME") not in ("BEVMAE", "VoxelMAE"):
-            raise ConfigError(f"MODEL.NAME {cfg.MODEL.get('NAME')!r}: give the pre-training config")
-        validate_config(cfg)
-    except ConfigError as err:
-        raise SystemExit(f"config error in {args.cfg_file}: {err}")
-    return cfg
+    return load_config_or_exit(args.cfg_file, args.set_cfgs)
 
 
 def resolve_data(args, cfg, path=None):
     from ..datasets import resolve_data_path
-    from ..engine.train_cli import project_root
 
     return resolve_data_path(path or args.data or cfg.DATA_CONFIG.DATA_PATH, project_root(args.cfg_file))
 

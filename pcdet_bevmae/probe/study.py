@@ -18,8 +18,7 @@ import numpy as np
 
 from .features import ProbeError
 from .finetune import Samples, build_encoder, finetune_once, mean_interval, paired_interval
-from .run import ProbeSetup, frame_targets, log, truths_of
-from .targets import BEV_STRIDE, BevGrid
+from .run import ProbeSetup, log
 
 # The paper's ablations (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels): (comparison,
 # variant a, variant b, paper's mAP of a, of b, note). a - b > 0 in the paper for every row.
@@ -71,13 +70,7 @@ class FinetuneSetup:
 
         def check(shape):
             if shape != (setup.grid.height, setup.grid.width):
-                ds = setup.train.dataset
-                setup.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, BEV_STRIDE, shape=shape)
-                setup.train_targets = frame_targets(setup.train, setup.grid, setup.class_names,
-                                                    self.opts.min_radius, self.opts.min_points)
-                setup.val_targets = frame_targets(setup.val, setup.grid, setup.class_names, self.opts.min_radius,
-                                                  self.opts.min_points)
-                setup.val_truths = truths_of(setup.val_targets, len(setup.class_names))
+                setup.fit_grid(shape)
             return setup.grid, setup.train_targets, setup.val_truths
         return check
 

@@ -2,7 +2,7 @@
 
 The BEV map `spatial_features` [C, H, W] has rows along y and columns along x (the encoder's indices are z, y, x).
 Cell (row iy, column ix) covers x in [x_min + ix * cell_x, x_min + (ix + 1) * cell_x) and likewise for y, with
-cell = BEV stride (8) x voxel size.
+cell = BEV stride (the encoder's: defaults.ENCODER_STRIDES) x voxel size, as geometry.py defines the cells.
 
 Per class a heatmap is 1 at the cell holding a box center and falls off as a Gaussian around it:
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-BEV_STRIDE = 8
+from ..geometry import cells_per_side, voxel_grid_size
 
 
 @dataclass(frozen=True)
@@ -32,16 +32,14 @@ class BevGrid:
     height: int  # rows (y)
 
     @classmethod
-    def from_range(cls, point_cloud_range, voxel_size, stride=BEV_STRIDE, shape=None):
-        """The grid of an encoder with BEV stride `stride`; `shape` (H, W) as the feature map has it, else the
-        stride-2-three-times size of the voxel grid (ceil at each halving, as the padded convs give)."""
+    def from_range(cls, point_cloud_range, voxel_size, stride, shape=None):
+        """The grid of an encoder with BEV stride `stride`; `shape` (H, W) as the feature map has it, else
+        geometry's cells of the voxel grid."""
         pcr = np.asarray(point_cloud_range, dtype=np.float64)
         voxel = np.asarray(voxel_size, dtype=np.float64)
         if shape is None:
-            cells = np.round((pcr[3:5] - pcr[0:2]) / voxel[:2]).astype(int)
-            for _ in range(int(round(math.log2(stride)))):
-                cells = -(-cells // 2)
-            shape = (int(cells[1]), int(cells[0]))
+            width, height = cells_per_side(voxel_grid_size(point_cloud_range, voxel_size), stride)
+            shape = (height, width)
         return cls(float(pcr[0]), float(pcr[1]), float(voxel[0] * stride), float(voxel[1] * stride),
                    int(shape[1]), int(shape[0]))
 

@@ -20,10 +20,10 @@ from functools import partial
 import numba
 import numpy as np
 
+from ..defaults import MASKING_DEFAULTS
+from ..geometry import BevCells
+from ..schema import validate_masking_step
 from .sample_rng import STREAM_MASK, sample_rng
-
-COORD_TARGETS = ("normalized", "absolute")
-DENSITY_TARGETS = ("occupied_volume", "official", "num_points")
 
 MASK_OUTPUT_KEYS = ("voxel_masked", "bev_mask_cells", "bev_mask_points", "bev_mask_point_cell", "bev_mask_density")
 
@@ -37,21 +37,10 @@ def num_cells_to_mask(num_nonempty, ratio):
     return int(min(max(n, 1), num_nonempty - 1))
 
 
-def bev_grid(point_cloud_range, voxel_size, stride):
-    """Fine grid (X, Y, Z), cell size (dx, dy) in metres and the BEV cell grid (W, H)."""
-    pcr = np.asarray(point_cloud_range, dtype=np.float32)
-    vsize = np.asarray(voxel_size, dtype=np.float32)
-    grid = np.round((pcr[3:6] - pcr[0:3]) / vsize).astype(np.int64)
-    cells_w = -(-int(grid[0]) // stride)
-    cells_h = -(-int(grid[1]) // stride)
-    cell_size = vsize[:2] * stride
-    return grid, cell_size, cells_w, cells_h
-
-
 @numba.njit(cache=True, nogil=True)
 def _masked_point_targets(points, pcr, vsize, grid, stride, cells_w, cell_row, centre_x, centre_y, centre_z, scale):
-    """One pass over the points: each point's voxel (floor((p - min) / v) in float32, as spconv assigns points),
-    its cell, and if that cell is masked, the point's row and offset to the cell centre divided by `scale`."""
+    """One pass over the points: each point's voxel and cell (geometry.py's rules, inlined for speed), and if
+    that cell is masked, the point's row and offset to the cell centre divided by `scale`."""
     n = points.shape[0]
     rows = np.full(n, -1, dtype=np.int64)
     hits = 0
@@ -78,10 +67,11 @@ def _masked_point_targets(points, pcr, vsize, grid, stride, cells_w, cell_row, c
 
 
 def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, voxel_size, point_cloud_range,
-                  coord_target="normalized", density_target="occupied_volume"):
+                  coord_target=MASKING_DEFAULTS["COORD_TARGET"], density_target=MASKING_DEFAULTS["DENSITY_TARGET"]):
     """The mask and targets of one sample. `voxel_coords` are (z, y, x) indices; `points` [P, >=3]."""
-    grid, cell_size, cells_w, cells_h = bev_grid(point_cloud_range, voxel_size, stride)
-    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    cells = BevCells.of(point_cloud_range, voxel_size, stride)
+    cells_h, cells_w = cells.shape
+    pcr = cells.point_cloud_range
     voxel_coords = np.asarray(voxel_coords).astype(np.int64, copy=False)
     voxel_cell = (voxel_coords[:, 1] // stride) * cells_w + voxel_coords[:, 2] // stride
 
@@ -98,18 +88,12 @@ def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, vo
 
     cell_y = masked_cells // cells_w
     cell_x = masked_cells % cells_w
-    centre_x = (pcr[0] + (cell_x + 0.5) * cell_size[0]).astype(np.float32)
-    centre_y = (pcr[1] + (cell_y + 0.5) * cell_size[1]).astype(np.float32)
-    centre_z = np.float32((pcr[2] + pcr[5]) / 2)
-    if coord_target == "normalized":
-        scale = np.array([cell_size[0], cell_size[1], pcr[5] - pcr[2]], dtype=np.float32)
-    elif coord_target == "absolute":
-        scale = np.ones(3, dtype=np.float32)
-    else:
-        raise ValueError(f"COORD_TARGET {coord_target!r}: use one of {COORD_TARGETS}")
+    centres = cells.centres(cell_y, cell_x)
+    scale = cells.target_scale(coord_target)
     offsets, gt_row = _masked_point_targets(
-        np.ascontiguousarray(points[:, :3], dtype=np.float32), pcr, np.asarray(voxel_size, dtype=np.float32),
-        grid, stride, cells_w, cell_row, centre_x, centre_y, centre_z, scale)
+        np.ascontiguousarray(points[:, :3], dtype=np.float32), pcr, cells.voxel_size, cells.grid_size, stride,
+        cells_w, cell_row, np.ascontiguousarray(centres[:, 0]), np.ascontiguousarray(centres[:, 1]),
+        np.float32(cells.centre_height), scale)
 
     num_points = np.bincount(gt_row, minlength=n_mask).astype(np.float32)
     if density_target == "occupied_volume":
@@ -118,10 +102,8 @@ def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, vo
     elif density_target == "official":
         capped = np.bincount(voxel_row[voxel_masked], weights=voxel_num_points[voxel_masked], minlength=n_mask)
         density = (capped / float(stride * stride)).astype(np.float32)
-    elif density_target == "num_points":
+    else:  # num_points (the schema checks the name)
         density = num_points
-    else:
-        raise ValueError(f"DENSITY_TARGET {density_target!r}: use one of {DENSITY_TARGETS}")
 
     return {
         "voxel_masked": voxel_masked,
@@ -143,7 +125,6 @@ def require_voxels(data_dict, step_name):
 def bev_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it never changes grid geometry."""
     if data_dict is None:
-        from ..schema import validate_masking_step
         validate_masking_step(config)
         return partial(bev_mae_masking, processor, config=config)
 
@@ -152,10 +133,10 @@ def bev_mae_masking(processor, data_dict=None, config=None):
         data_dict["voxel_coords"], data_dict["voxel_num_points"], data_dict["points"],
         rng=sample_rng(data_dict, STREAM_MASK),
         ratio=float(config.MASK_RATIO),
-        stride=int(config.get("BEV_STRIDE", 8)),
+        stride=int(config.BEV_STRIDE),
         voxel_size=processor.voxel_size,
         point_cloud_range=processor.point_cloud_range,
-        coord_target=config.get("COORD_TARGET", "normalized"),
-        density_target=config.get("DENSITY_TARGET", "occupied_volume"),
+        coord_target=config.COORD_TARGET,
+        density_target=config.DENSITY_TARGET,
     ))
     return data_dict

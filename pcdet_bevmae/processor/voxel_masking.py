@@ -20,29 +20,19 @@ from functools import partial
 
 import numpy as np
 
+from ..defaults import VOXEL_MASKING_DEFAULTS
+from ..geometry import point_voxel_indices, target_scale, voxel_centres
+from ..schema import validate_voxel_masking_step
 from .bev_masking import num_cells_to_mask, require_voxels
 from .sample_rng import STREAM_MASK, sample_rng
 
-COORD_TARGETS = ("normalized", "absolute")
 VOXEL_MASK_OUTPUT_KEYS = ("voxel_mask_coords", "voxel_mask_points", "voxel_mask_point_voxel")
 
 
-def point_voxel_indices(points, voxel_size, point_cloud_range):
-    """(ix, iy, iz) int64 [P, 3] of each point and whether it is inside the grid, in float32 arithmetic."""
-    pcr = np.asarray(point_cloud_range, dtype=np.float32)
-    vsize = np.asarray(voxel_size, dtype=np.float32)
-    grid = np.round((pcr[3:6] - pcr[0:3]) / vsize).astype(np.int64)
-    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
-    idx = np.floor((xyz - pcr[:3]) / vsize).astype(np.int64)
-    inside = np.all((idx >= 0) & (idx < grid), axis=1)
-    return idx, inside, grid
-
-
-def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_range, coord_target="normalized"):
+def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_range,
+                    coord_target=VOXEL_MASKING_DEFAULTS["COORD_TARGET"]):
     """The mask and targets of one sample. `voxel_coords` are (z, y, x) indices; `points` [P, >=3].
     Returns the targets (keys above) and `keep`, the bool [V] flag of the visible voxels."""
-    if coord_target not in COORD_TARGETS:
-        raise ValueError(f"COORD_TARGET {coord_target!r}: use one of {COORD_TARGETS}")
     voxel_coords = np.asarray(voxel_coords).astype(np.int64, copy=False).reshape(-1, 3)
     num_voxels = len(voxel_coords)
     n_mask = num_cells_to_mask(num_voxels, ratio)
@@ -64,12 +54,8 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
         hit &= sorted_keys[slot_c] == point_keys
     point_row = order[slot_c[hit]] if n_mask > 0 else np.zeros(0, dtype=np.int64)
 
-    vsize = np.asarray(voxel_size, dtype=np.float64)
-    pcr = np.asarray(point_cloud_range, dtype=np.float64)
-    centres = pcr[:3] + (idx[hit].astype(np.float64) + 0.5) * vsize
-    offsets = points[hit, :3].astype(np.float64) - centres
-    if coord_target == "normalized":
-        offsets = offsets / vsize
+    centres = voxel_centres(idx[hit][:, ::-1], voxel_size, point_cloud_range)
+    offsets = (points[hit, :3].astype(np.float64) - centres) / target_scale(coord_target, voxel_size, np.float64)
     return {
         "keep": keep,
         "voxel_mask_coords": masked.astype(np.int32).reshape(-1, 3),
@@ -81,7 +67,6 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
 def voxel_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it removes the masked voxels."""
     if data_dict is None:
-        from ..schema import validate_voxel_masking_step
         validate_voxel_masking_step(config)
         return partial(voxel_mae_masking, processor, config=config)
 
@@ -92,7 +77,7 @@ def voxel_mae_masking(processor, data_dict=None, config=None):
         ratio=float(config.MASK_RATIO),
         voxel_size=processor.voxel_size,
         point_cloud_range=processor.point_cloud_range,
-        coord_target=config.get("COORD_TARGET", "normalized"),
+        coord_target=config.COORD_TARGET,
     )
     keep = out.pop("keep")
     for key in ("voxels", "voxel_coords", "voxel_num_points"):

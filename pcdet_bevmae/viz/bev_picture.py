@@ -7,6 +7,9 @@ voxels' columns instead of BEV cells.
 """
 import numpy as np
 
+from ..geometry import (BevCells, cells_per_side, from_target, point_voxel_indices, target_scale, voxel_centres,
+                        voxel_size_of)
+
 EMPTY, VISIBLE, MASKED = 0, 1, 2
 COLOURS = {
     "empty": "#ffffff",
@@ -50,72 +53,82 @@ def _rows_of_sample(batch_dict, key, index):
     return table[mine, 1:], mine
 
 
+def _bev_units(step, batch_dict, index, pcr, vsize):
+    """BEV-MAE's masked units of sample `index`: its masked BEV cells."""
+    cells = BevCells.of(pcr, vsize, step.BEV_STRIDE)
+    masked_yx, mine = _rows_of_sample(batch_dict, "bev_mask_cells", index)       # (y, x)
+    masked_yx = masked_yx.astype(np.int64)
+    return {"stride": cells.stride, "units": "cells", "masked_yx": masked_yx, "mine": mine,
+            "centres": cells.centres(masked_yx[:, 0], masked_yx[:, 1], np.float64),
+            "scale": cells.target_scale(step.COORD_TARGET, np.float64),
+            "keys": ("bev_mask_points", "bev_mask_point_cell", "bevmae_pred_points")}
+
+
+def _voxel_units(step, batch_dict, index, pcr, vsize):
+    """VoxelMAE's masked units of sample `index`: its masked fine voxels, drawn as their columns."""
+    masked, mine = _rows_of_sample(batch_dict, "voxel_mask_coords", index)       # (z, y, x)
+    masked = masked.astype(np.int64)
+    return {"stride": 1, "units": "voxel columns", "masked_yx": masked[:, 1:3], "masked_zyx": masked, "mine": mine,
+            "centres": voxel_centres(masked, vsize, pcr), "scale": target_scale(step.COORD_TARGET, vsize, np.float64),
+            "keys": ("voxel_mask_points", "voxel_mask_point_voxel", "voxelmae_pred_points")}
+
+
+def _hidden_points(units, classes, point_idx, grid):
+    """Whether each (in-grid) point lies in a masked unit."""
+    if "masked_zyx" in units:   # VoxelMAE: a point is hidden when its own voxel is masked
+        def key(zyx):
+            return (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]
+        return np.isin(key(point_idx[:, ::-1]), key(units["masked_zyx"]))
+    stride = units["stride"]
+    return classes[point_idx[:, 1] // stride, point_idx[:, 0] // stride] == MASKED
+
+
+def _true_and_predicted(units, batch_dict):
+    """Metric (x, y) of the sample's target points and, when the batch holds predictions, the predicted ones."""
+    target_key, row_key, pred_key = units["keys"]
+    mine, centres, scale = units["mine"], units["centres"], units["scale"]
+    # target rows are numbered over the whole batch: renumber to this sample's masked units
+    first_row = int(np.argmax(mine)) if mine.any() else 0
+    rows = _numpy(batch_dict[row_key]).astype(np.int64)
+    own = (rows >= first_row) & (rows < first_row + len(centres))
+    targets = _numpy(batch_dict[target_key])[own].astype(np.float64)
+    true_points = from_target(targets, centres[rows[own] - first_row], scale)[:, :2]
+    pred_points = np.zeros((0, 2))
+    if pred_key in batch_dict:
+        pred = _numpy(batch_dict[pred_key])[mine].astype(np.float64)
+        pred_points = from_target(pred, centres[:, None, :], scale).reshape(-1, 3)[:, :2]
+    return true_points, pred_points
+
+
 def bev_layers(cfg, batch_dict, index=0):
     """Sample `index` of a collated batch_dict (numpy or tensors; predictions optional) as a dict of arrays:
     range (x0, y0, x1, y1) and unit (dx, dy) in metres, classes [H, W] (EMPTY / VISIBLE / MASKED, row 0 at y0),
     visible_points [P, 2] (points outside masked units), true_points [T, 2], pred_points [K, 2] (empty without
-    predictions), and units ('cells' or 'voxel columns')."""
+    predictions), and units ('cells' or 'voxel columns'). `cfg` is a checked config (schema.validate_config)."""
     data = cfg.DATA_CONFIG
     pcr = np.asarray(data.POINT_CLOUD_RANGE, dtype=np.float64)
+    vsize = np.asarray(voxel_size_of(data), dtype=np.float64)
     steps = {s.NAME: s for s in data.DATA_PROCESSOR}
-    vsize = np.asarray(steps["transform_points_to_voxels"].VOXEL_SIZE, dtype=np.float64)
-    grid = np.round((pcr[3:6] - pcr[:3]) / vsize).astype(np.int64)
+    if cfg.MODEL.NAME == "VoxelMAE":
+        units = _voxel_units(steps["voxel_mae_masking"], batch_dict, index, pcr, vsize)
+    else:
+        units = _bev_units(steps["bev_mae_masking"], batch_dict, index, pcr, vsize)
+    stride = units["stride"]
     points, _ = _rows_of_sample(batch_dict, "points", index)
-    points = points[:, :3].astype(np.float64)
     visible_coords, _ = _rows_of_sample(batch_dict, "voxel_coords", index)          # (z, y, x)
     visible_coords = visible_coords.astype(np.int64)
 
-    if cfg.MODEL.NAME == "VoxelMAE":
-        step = steps["voxel_mae_masking"]
-        stride, units = 1, "voxel columns"
-        masked, mine = _rows_of_sample(batch_dict, "voxel_mask_coords", index)       # (z, y, x)
-        masked = masked.astype(np.int64)
-        masked_yx = masked[:, 1:3]
-        centres = pcr[:3] + (masked[:, ::-1] + 0.5) * vsize
-        scale = vsize
-        target_key, row_key, pred_key = "voxel_mask_points", "voxel_mask_point_voxel", "voxelmae_pred_points"
-    else:
-        step = steps["bev_mae_masking"]
-        stride, units = int(step.get("BEV_STRIDE", 8)), "cells"
-        masked_yx, mine = _rows_of_sample(batch_dict, "bev_mask_cells", index)     # (y, x)
-        masked_yx = masked_yx.astype(np.int64)
-        cell = vsize[:2] * stride
-        centres = np.column_stack([pcr[:2] + (masked_yx[:, ::-1] + 0.5) * cell,
-                                   np.full(len(masked_yx), (pcr[2] + pcr[5]) / 2)])
-        scale = np.array([cell[0], cell[1], pcr[5] - pcr[2]])
-        target_key, row_key, pred_key = "bev_mask_points", "bev_mask_point_cell", "bevmae_pred_points"
-    if step.get("COORD_TARGET", "normalized") == "absolute":
-        scale = np.ones(3)
-    unit = vsize[:2] * stride
-    shape = (-(-int(grid[1]) // stride), -(-int(grid[0]) // stride))
-    classes = np.full(shape, EMPTY, dtype=np.int8)
+    point_idx, inside, grid = point_voxel_indices(points, vsize, pcr)
+    width, height = cells_per_side(grid, stride)
+    classes = np.full((height, width), EMPTY, dtype=np.int8)
     classes[visible_coords[:, 1] // stride, visible_coords[:, 2] // stride] = VISIBLE
-    classes[masked_yx[:, 0], masked_yx[:, 1]] = MASKED
-
-    point_idx = np.floor((points - pcr[:3]) / vsize).astype(np.int64)
-    inside = np.all((point_idx >= 0) & (point_idx < grid), axis=1)
-    point_idx = point_idx[inside]
-    if cfg.MODEL.NAME == "VoxelMAE":   # a point is hidden when its own voxel is masked
-        def key(zyx):
-            return (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]
-        hidden = np.isin(key(point_idx[:, ::-1]), key(masked))
-    else:
-        hidden = classes[point_idx[:, 1] // stride, point_idx[:, 0] // stride] == MASKED
-    visible_points = points[inside][~hidden][:, :2]
-
-    # target rows are numbered over the whole batch: renumber to this sample's masked units
-    first_row = int(np.argmax(mine)) if mine.any() else 0
-    rows = _numpy(batch_dict[row_key]).astype(np.int64)
-    own = (rows >= first_row) & (rows < first_row + len(masked_yx))
-    targets = _numpy(batch_dict[target_key])[own].astype(np.float64)
-    true_points = (centres[rows[own] - first_row] + targets * scale)[:, :2]
-    pred_points = np.zeros((0, 2))
-    if pred_key in batch_dict:
-        pred = _numpy(batch_dict[pred_key])[mine].astype(np.float64)
-        pred_points = (centres[:, None, :] + pred * scale).reshape(-1, 3)[:, :2]
-    return {"range": (pcr[0], pcr[1], pcr[3], pcr[4]), "unit": tuple(unit), "classes": classes,
+    classes[units["masked_yx"][:, 0], units["masked_yx"][:, 1]] = MASKED
+    hidden = _hidden_points(units, classes, point_idx[inside], grid)
+    visible_points = points[inside][~hidden][:, :2].astype(np.float64)
+    true_points, pred_points = _true_and_predicted(units, batch_dict)
+    return {"range": (pcr[0], pcr[1], pcr[3], pcr[4]), "unit": tuple(vsize[:2] * stride), "classes": classes,
             "visible_points": visible_points, "true_points": true_points, "pred_points": pred_points,
-            "units": units}
+            "units": units["units"]}
 
 
 def draw_bev(layers, title=None, inches=8.0, dpi=120):
