@@ -156,7 +156,7 @@ def _opts(**kw):
 
 def test_probe_keeps_the_encoder_frozen(tiny_scenes, tmp_path, one_thread):
     from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
-    from pcdet_bevmae.probe import run
+    from pcdet_bevmae.probe import cli, run
 
     cfg = _demo_cfg(tiny_scenes)
     setup = run.ProbeSetup(cfg, tiny_scenes, _opts())
@@ -192,14 +192,14 @@ def test_probe_keeps_the_encoder_frozen(tiny_scenes, tmp_path, one_thread):
 
 def test_command_line_compare(tiny_scenes, tmp_path, capsys, one_thread):
     from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
-    from pcdet_bevmae.probe import run
+    from pcdet_bevmae.probe import cli, run
     from pcdet_bevmae.probe.features import open_frames, probe_data_config
 
     cfg = _demo_cfg(tiny_scenes)
     frames, _ = open_frames(probe_data_config(cfg.DATA_CONFIG))
     ckpt = tmp_path / "ckpt.pth"
     save_checkpoint(checkpoint_state(run.build_probe_model(cfg, frames.dataset, seed=1)), ckpt)
-    run.main(["--cfg_file", str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml"), "--data", str(tiny_scenes),
+    cli.main(["--cfg_file", str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml"), "--data", str(tiny_scenes),
               "--compare", str(ckpt), "--epochs", "1", "--seeds", "2", "--hidden", "8", "--cache_dir",
               str(tmp_path / "cache"), "--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)])
     out = capsys.readouterr().out.strip().splitlines()

@@ -133,7 +133,7 @@ def test_both_inits_see_the_same_batches(tiny_scenes, tmp_path, monkeypatch, one
 
 def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noqa: F811
     from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
-    from pcdet_bevmae.probe import run
+    from pcdet_bevmae.probe import cli, run
 
     setup = _setup(tiny_scenes)
     ckpt = tmp_path / "ckpt.pth"
@@ -142,7 +142,7 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     common = ["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--finetune", "--seeds", "2", "--steps", "2",
               "--batch_size", "2", "--hidden", "8"]
     tail = ["--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)]
-    run.main(common + ["--compare", str(ckpt), "--train_frames", "1,2", "--json", str(tmp_path / "sweep.json"),
+    cli.main(common + ["--compare", str(ckpt), "--train_frames", "1,2", "--json", str(tmp_path / "sweep.json"),
                        "--plot", str(tmp_path / "sweep.png")] + tail)
     out = capsys.readouterr().out
     assert "difference [95 % CI]" in out
@@ -151,7 +151,7 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     assert len({tuple(r["train_frame_ids"]) for r in payload["runs"] if r["point"] == 1}) == 1
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
 
-    run.main(common + ["--random", "--train_frames", "2", "--json", str(tmp_path / "abl.json"),
+    cli.main(common + ["--random", "--train_frames", "2", "--json", str(tmp_path / "abl.json"),
                        "--variant", "full", DEMO_CFG, str(ckpt), "--variant", "no_token",
                        str(REPO / "cfgs" / "demo" / "ablations" / "no_token.yaml"), str(ckpt)] + tail)
     out = capsys.readouterr().out
@@ -160,13 +160,13 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     assert sorted({r["variant"] for r in payload["runs"]}) == ["full", "no_token", "random"]
 
     with pytest.raises(SystemExit):  # a list of points is for --finetune only
-        run.main(["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--random", "--train_frames", "1,2"] + tail)
+        cli.main(["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--random", "--train_frames", "1,2"] + tail)
 
 
 def test_ablation_configs_load_and_differ_from_the_demo_config_as_named():
     import argparse
 
-    from pcdet_bevmae.probe.run import load_cfg
+    from pcdet_bevmae.probe.cli import load_cfg
 
     def cfg(name):
         return load_cfg(argparse.Namespace(cfg_file=str(REPO / "cfgs" / "demo" / "ablations" / f"{name}.yaml"),

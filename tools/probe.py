@@ -6,7 +6,7 @@
     python tools/probe.py --cfg_file CFG --data LABELLED --val_data HELDOUT --finetune --random --train_frames 8 \
         --variant NAME VARIANT_CFG CKPT [--variant ...]                               # ablations vs random init
 
-See pcdet_bevmae/probe/run.py (frozen) and finetune.py / study.py (--finetune) for the protocols and `python tools/probe.py --help` for the flags.
+See pcdet_bevmae/probe/run.py (frozen), cli.py (flags) and finetune.py / study.py (--finetune) for the protocols and `python tools/probe.py --help` for the flags.
 """
 import sys
 import warnings
@@ -17,7 +17,7 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pcdet_bevmae.probe.run import main
+from pcdet_bevmae.probe.cli import main
 
 if __name__ == "__main__":
     warnings.filterwarnings("ignore", category=UserWarning, module="spconv")

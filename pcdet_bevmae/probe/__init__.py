@@ -10,7 +10,8 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 - `metrics`: peak decoding and center-distance AP
 - `features`: the frozen encoder, probe datasets, labels and the BEV feature cache
 - `head`: the probe head and its loss
-- `run`: the protocol, the table and `tools/probe.py`'s command line
+- `run`: the frozen-encoder protocol and its table
+- `cli`: `tools/probe.py`'s command line
 - `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head; paired t-intervals
 - `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture
 """

@@ -1,4 +1,4 @@
-"""The probe protocol and `tools/probe.py`'s command line.
+"""The frozen-encoder probe protocol (the command line: cli.py).
 
     python tools/probe.py --cfg_file CFG --data DATA_PATH (--ckpt CKPT | --random | --compare CKPT)
                           [--train_frames N --val_frames M --epochs E --seed S --seeds K] [--set KEY VALUE ...]
@@ -9,19 +9,13 @@ the same for every seed. Both encoders see the same frames and the same head. Wi
 holds the paired difference (pre-trained minus random, per seed), and the last line is the pre-trained
 encoder's `probe_map` (mean over classes and over the 1 m and 2 m thresholds).
 """
-import argparse
-import json
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..config import project_root
 from ..defaults import ENCODER_STRIDES
-from ..engine.checkpoint import CheckpointError
-from .features import (ProbeError, build_probe_model, config_digest, encoder_modules, extract_features,
+from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_encoder_weights, open_frames, probe_data_config)
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
@@ -178,7 +172,7 @@ def run_encoder(setup, ckpt, seeds):
 
 # ----------------------------------------------------------------------------- report
 
-def _stats(values):
+def mean_and_std(values):
     values = np.asarray([v for v in values], dtype=np.float64)
     if np.isnan(values).any():
         return float("nan"), float("nan")
@@ -186,7 +180,7 @@ def _stats(values):
 
 
 def _cell(values, signed=False):
-    mean, std = _stats(values)
+    mean, std = mean_and_std(values)
     if np.isnan(mean):
         return f"{'n/a':>15s}"
     text = f"{mean:+.3f}" if signed else f"{mean:.3f}"
@@ -232,157 +226,3 @@ def format_table(setup, rows, seeds):
 
 def paired_difference(a, b):
     return {key: [x - y for x, y in zip(a[key], b[key])] for key in a}
-
-
-# ----------------------------------------------------------------------------- command line
-
-def build_parser():
-    parser = argparse.ArgumentParser(description="Probe a frozen BEV-MAE encoder with a small center-heatmap head "
-                                                 "(pre-trained vs random init)")
-    parser.add_argument("--cfg_file", required=True, help="the pre-training config (model, geometry, features)")
-    parser.add_argument("--data", default=None, help="DATA_PATH of labelled frames (default: the config's)")
-    which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--ckpt", default=None, help="probe the encoder of this checkpoint")
-    which.add_argument("--random", action="store_true", help="probe a randomly initialised encoder")
-    which.add_argument("--compare", default=None, metavar="CKPT", help="probe CKPT and random init side by side")
-    parser.add_argument("--train_frames", default=None,
-                        help="frames training the head (default: all); with --finetune a list, e.g. 2,4,8,16,32")
-    parser.add_argument("--val_frames", type=int, default=None, help="held-out frames (default: all)")
-    parser.add_argument("--val_data", default=None,
-                        help="take the held-out frames from every split of this DATA_PATH instead (e.g. scenes "
-                             "generated with another seed); the head then trains on --data's train split")
-    parser.add_argument("--epochs", type=int, default=40, help="head training epochs")
-    parser.add_argument("--seed", type=int, default=0, help="first seed")
-    parser.add_argument("--seeds", type=int, default=1, help="number of seeds (seed, seed + 1, ...)")
-    parser.add_argument("--lr", type=float, default=1e-3, help="head learning rate (Adam)")
-    parser.add_argument("--batch_size", type=int, default=4)
-    parser.add_argument("--hidden", type=int, default=64, help="head hidden channels")
-    parser.add_argument("--min_radius", type=int, default=1, help="smallest Gaussian window half-size, cells")
-    parser.add_argument("--min_points", type=int, default=1, help="drop boxes with fewer lidar points")
-    parser.add_argument("--top_k", type=int, default=50, help="peaks kept per class and frame")
-    parser.add_argument("--no_offset", action="store_true", help="no sub-cell offset head (peaks at cell centers)")
-    parser.add_argument("--classes", default=None, help="comma-separated classes to probe (default CLASS_NAMES)")
-    parser.add_argument("--cache_dir", default=None, help="keep BEV features as .npy here (default: in memory)")
-    parser.add_argument("--json", default=None, help="also write the results to this file")
-    tune = parser.add_argument_group("fine-tuning (--finetune; see pcdet_bevmae/probe/finetune.py)")
-    tune.add_argument("--finetune", action="store_true",
-                      help="train the encoder with the head (default: frozen encoder, cached features)")
-    tune.add_argument("--steps", type=int, default=60, help="optimizer steps per run, the same for every point")
-    tune.add_argument("--encoder_lr", type=float, default=None, help="encoder learning rate (default: --lr / 10)")
-    tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
-    tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
-    tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")
-    tune.add_argument("--variant", nargs=3, action="append", default=None, metavar=("NAME", "CFG", "CKPT"),
-                      help="ablations: a pre-training variant (its config and checkpoint), repeated; compared "
-                           "with each other and with random init at one --train_frames value")
-    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
-                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
-    return parser
-
-
-def load_cfg(args):
-    from ..schema import load_config_or_exit
-
-    return load_config_or_exit(args.cfg_file, args.set_cfgs)
-
-
-def resolve_data(args, cfg, path=None):
-    from ..datasets import resolve_data_path
-
-    return resolve_data_path(path or args.data or cfg.DATA_CONFIG.DATA_PATH, project_root(args.cfg_file))
-
-
-def main(argv=None):
-    args = build_parser().parse_args(argv)
-    if args.seeds < 1 or args.epochs < 1:
-        raise SystemExit("--seeds and --epochs must be positive")
-    cfg = load_cfg(args)
-    seeds = list(range(args.seed, args.seed + args.seeds))
-    if args.finetune or args.variant:
-        return finetune_main(args, cfg, seeds)
-    if args.train_frames is not None:
-        try:
-            args.train_frames = int(args.train_frames)
-        except ValueError:
-            raise SystemExit(f"--train_frames {args.train_frames!r}: one integer (a list needs --finetune)")
-    start = time.time()
-    try:
-        if args.val_data:
-            args.val_data = str(resolve_data(args, cfg, args.val_data))
-        setup = ProbeSetup(cfg, resolve_data(args, cfg), args)
-    except (ProbeError, FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"probe: {err}")
-    grid = setup.grid
-    held = f" (from {args.val_data})" if args.val_data else ""
-    log(f"probe: {setup.data_cfg.DATA_PATH} ({setup.train.kind}), {len(setup.train)} train / {len(setup.val)} "
-        f"held-out frames{held}, BEV {grid.height} x {grid.width} cells of {grid.cell_x:.2f} m, classes "
-        f"{setup.class_names}; head 2 x conv3x3 (-> {args.hidden} -> {len(setup.class_names)} heatmaps"
-        f"{'' if args.no_offset else ' + 2 offsets'}), {args.epochs} epochs, seeds {seeds}")
-
-    runs = []
-    try:
-        if args.compare or args.ckpt:
-            ckpt = args.compare or args.ckpt
-            log(f"pre-trained encoder {ckpt}")
-            runs.append(("pretrained", run_encoder(setup, ckpt, seeds)))
-        if args.compare or args.random:
-            log("random-init encoder")
-            runs.append(("random", run_encoder(setup, None, seeds)))
-    except (ProbeError, CheckpointError, FileNotFoundError) as err:
-        raise SystemExit(f"probe: {err}")
-
-    summaries = [(label, summarize(results), False) for label, results in runs]
-    rows = list(summaries)
-    if len(summaries) == 2:
-        rows.append(("difference", paired_difference(summaries[0][1], summaries[1][1]), True))
-    log("")
-    log(format_table(setup, rows, seeds))
-    log(f"time: features {setup.feature_seconds:.0f} s, heads {setup.head_seconds:.0f} s, "
-        f"total {time.time() - start:.0f} s")
-    if args.json:
-        payload = {"seeds": seeds, "train_frames": len(setup.train), "val_frames": len(setup.val),
-                   "counts": setup.counts, "args": vars(args),
-                   "results": {label: [_jsonable(r) for r in results] for label, results in runs}}
-        Path(args.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
-    final = {label: summary for label, summary, _ in rows}
-    if "difference" in final:
-        log(f"probe_map_random={_stats(final['random']['probe_map'])[0]:.4f}")
-        log(f"probe_map_difference={_stats(final['difference']['probe_map'])[0]:+.4f}")
-    log(f"probe_map={_stats(rows[0][1]['probe_map'])[0]:.4f}")
-    return {label: results for label, results in runs}
-
-
-def finetune_main(args, cfg, seeds):
-    from .study import run_ablations, run_sweep
-
-    if args.steps < 1 or args.warmup_steps < 0:
-        raise SystemExit("--steps must be positive and --warmup_steps not negative")
-    if args.encoder_lr is None:
-        args.encoder_lr = args.lr / 10
-    try:
-        if args.val_data:
-            args.val_data = str(resolve_data(args, cfg, args.val_data))
-        data_path = resolve_data(args, cfg)
-        if args.variant:
-            if args.compare or args.ckpt:
-                raise SystemExit("--variant takes the checkpoints itself: use it with --random")
-            variants = [(name, cfg_file, ckpt) for name, cfg_file, ckpt in args.variant]
-
-            def variant_cfg(cfg_file):
-                return load_cfg(argparse.Namespace(cfg_file=cfg_file, set_cfgs=args.set_cfgs))
-            return run_ablations(cfg, data_path, variants, args, seeds, variant_cfg)
-        if not args.compare:
-            raise SystemExit("--finetune runs the sweep with --compare CKPT (pre-trained against random init)")
-        return run_sweep(cfg, data_path, args.compare, args, seeds)
-    except (ProbeError, CheckpointError, FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"probe: {err}")
-
-
-def _jsonable(result):
-    return {"ap": {name: {str(t): v for t, v in aps.items()} for name, aps in result["ap"].items()},
-            "mean": {str(t): v for t, v in result["mean"].items()}, "probe_map": result["probe_map"],
-            "loss_first_epoch": result["loss_first_epoch"], "loss_last_epoch": result["loss_last_epoch"]}
-
-
-if __name__ == "__main__":
-    sys.exit(main())
