@@ -27,7 +27,7 @@ CFG=cfgs/waymo/bevmae_pretrain.yaml
 if [ "$SMALL" = 1 ]; then CFG=cfgs/demo/bevmae_demo.yaml; fi
 "$PY" - "$WORK" "$SMALL" <<'PYEOF'
 import sys
-from pcdet_bevmae.demo.scene import write_folder
+from pcdet_bevmae.demo import write_folder
 small = sys.argv[2] == "1"
 beams = dict(num_beams=16, azimuth_steps=512) if small else {}
 write_folder(sys.argv[1] + "/frames", num_frames=4, seed=0, fmt="npy", progress=False, **beams)      # Waymo-sized

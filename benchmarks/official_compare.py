@@ -26,7 +26,7 @@ Voxel size, range and voxel limits of the official config are set to ours where 
 are the same; differences are printed).
 
 Frames: `.npy` / `.bin` scans (x, y, z, intensity, elongation) from `--points`, the first 2 x batch_size of them;
-without it, Waymo-sized ray-cast scans are generated (`pcdet_bevmae.demo.scene.write_folder`).
+without it, Waymo-sized ray-cast scans are generated (`pcdet_bevmae.demo.write_folder`).
 
 Output: one table (median, min and max of each figure over all timed steps or processes) and, last, the line
 `official_over_ours=X ours_over_encoder=Y official_over_encoder=Z mem_official_over_ours=W`
@@ -433,7 +433,7 @@ def report(args, results, frames_dir, notes):
     print(f"official_compare: device {args.device}; threads {args.threads} (torch reports "
           f"{first.get('torch_threads', '?')}); batch {args.batch_size}; {args.steps} timed steps after "
           f"{args.warmup} warm-up per process; {args.rounds} processes per implementation, interleaved; "
-          f"frames {frames_dir if args.points else 'generated (demo.scene.write_folder, seed 0)'} ({first.get('points_per_frame', 0):.0f} points, "
+          f"frames {frames_dir if args.points else 'generated (demo.write_folder, seed 0)'} ({first.get('points_per_frame', 0):.0f} points, "
           f"{results['encoder'][0]['voxels_per_frame'] if results.get('encoder') else 0:.0f} voxels per frame); "
           f"memory = {mem}")
     for note in notes:

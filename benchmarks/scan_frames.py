@@ -8,7 +8,7 @@ def frames_dir(points, num_frames):
     """`points` when given; otherwise a temporary folder of `num_frames` generated `.npy` scans."""
     if points is not None:
         return points
-    from pcdet_bevmae.demo.scene import write_folder
+    from pcdet_bevmae.demo import write_folder
 
     tmp = tempfile.TemporaryDirectory()
     _generated.append(tmp)

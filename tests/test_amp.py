@@ -185,7 +185,7 @@ def test_sparse_decoder_equals_dense_under_autocast(one_thread):
 def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path):
     """`tools/train.py --use_amp` end to end on generated scans: CPU bf16 by default, fp16 + GradScaler on
     request (CUDA's path)."""
-    from pcdet_bevmae.demo.scene import write_folder
+    from pcdet_bevmae.demo import write_folder
     from test_faults import folder_cmd, run
 
     scans = tmp_path / "scans"

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcdet_bevmae.demo.scene import make_scene, sample_objects, write_folder, write_waymo_processed
+from pcdet_bevmae.demo import make_scene, sample_objects, write_folder, write_waymo_processed
 
 HEIGHT = 1.9
 SMALL = dict(num_beams=32, azimuth_steps=512)

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pcdet_bevmae.demo.scene import write_folder
+from pcdet_bevmae.demo import write_folder
 from pcdet_bevmae.engine.trainer import INJECT_NAN_ENV
 
 REPO = Path(__file__).resolve().parents[1]

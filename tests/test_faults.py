@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcdet_bevmae.demo.scene import write_folder
+from pcdet_bevmae.demo import write_folder
 from test_models import ListDataset
 
 REPO = Path(__file__).resolve().parents[1]

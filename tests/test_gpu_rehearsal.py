@@ -5,7 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from pcdet_bevmae.demo.scene import write_folder
+from pcdet_bevmae.demo import write_folder
 
 REPO = Path(__file__).resolve().parents[1]
 

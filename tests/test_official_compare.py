@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pcdet_bevmae.demo.scene import write_folder
+from pcdet_bevmae.demo import write_folder
 
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "benchmarks" / "official_compare.py"

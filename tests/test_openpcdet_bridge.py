@@ -39,7 +39,7 @@ from pcdet.models.backbones_3d import vfe  # noqa: E402
 from pcdet.models.detectors.detector3d_template import Detector3DTemplate  # noqa: E402
 
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
-from pcdet_bevmae.demo.scene import write_folder, write_waymo_processed  # noqa: E402
+from pcdet_bevmae.demo import write_folder, write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS, bev_mae_masking  # noqa: E402
 from pcdet_bevmae.transfer import PretrainedLoadError, check_transfer, load_encoder_weights  # noqa: E402

@@ -31,7 +31,7 @@ from train_utils.optimization import build_optimizer, build_scheduler  # noqa: E
 
 from pcdet_bevmae.compat import openpcdet  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
-from pcdet_bevmae.demo.scene import write_waymo_processed  # noqa: E402
+from pcdet_bevmae.demo import write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine import train_cli  # noqa: E402
 
 # cfgs/demo/ablations/ are the fine-tuning probe's variants of the demo config: they name it as their base, whose

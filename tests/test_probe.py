@@ -129,7 +129,7 @@ PROBE_RANGE = [-6.4, -6.4, -2.0, 6.4, 6.4, 4.0]  # 64 x 64 x 40 voxels of 0.2 m 
 
 @pytest.fixture(scope="module")
 def tiny_scenes(tmp_path_factory):
-    from pcdet_bevmae.demo.scene import write_waymo_processed
+    from pcdet_bevmae.demo import write_waymo_processed
 
     out = tmp_path_factory.mktemp("probe_scenes")
     write_waymo_processed(out, num_sequences=2, frames_per_sequence=2, seed=3, num_beams=16, azimuth_steps=256,

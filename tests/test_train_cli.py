@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pcdet_bevmae.demo.scene import write_waymo_processed
+from pcdet_bevmae.demo import write_waymo_processed
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"

@@ -229,7 +229,7 @@ def write_raw(raw):
 
 def test_conversion_layout_resume_and_reader(tmp_path, tiny_cfg):
     from pcdet_bevmae.datasets import build_dataset
-    from pcdet_bevmae.demo.scene import write_waymo_processed
+    from pcdet_bevmae.demo import write_waymo_processed
 
     raw, out = tmp_path / "raw", tmp_path / "waymo"
     write_raw(raw)

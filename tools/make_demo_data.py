@@ -10,7 +10,7 @@ try:
 except ImportError:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pcdet_bevmae.demo.scene import write_folder, write_waymo_processed
+from pcdet_bevmae.demo import write_folder, write_waymo_processed
 
 META_FILE = "demo_meta.json"
 PROCESSED_TAG = "waymo_processed_data_v0_5_0"
