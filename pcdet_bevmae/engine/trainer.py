@@ -108,6 +108,45 @@ def _stop_on_data_error(error, device, epoch, it):
                             f"{messages[0]}")
 
 
+def _skip_step(stats, logger, epoch, it, bad_ranks):
+    stats["skipped"].append(it)
+    logger.warning(f"epoch {epoch} iteration {it}: non-finite loss on rank(s) {bad_ranks}, step skipped on every rank")
+    stats["in_a_row"] += 1
+    if stats["in_a_row"] >= MAX_NONFINITE_IN_A_ROW:
+        raise TrainingError(f"{MAX_NONFINITE_IN_A_ROW} non-finite losses in a row; lower OPTIMIZATION.LR or check "
+                            "the data for broken scans")
+
+
+def _optimizer_step(model, optimizer, loss, scaler, grad_clip):
+    """Backward, clip, step (through the GradScaler when there is one); returns the gradient norm."""
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
+    else:
+        loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    if scaler is not None:
+        scaler.step(optimizer)    # skipped by the scaler when a gradient is inf / NaN: the same on every rank
+        scaler.update()
+    else:
+        optimizer.step()
+    getattr(model, "module", model).update_global_step()
+    return grad_norm
+
+
+def _log_step(bar, tb_log, picture, optimizer, loss_value, grad_norm, tb_dict, it):
+    lr = current_lr(optimizer)
+    bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}")
+    if tb_log is not None:
+        tb_log.add_scalar("train/loss", loss_value, it)
+        tb_log.add_scalar("meta_data/learning_rate", lr, it)
+        tb_log.add_scalar("train/grad_norm", float(grad_norm), it)
+        for key, val in tb_dict.items():
+            tb_log.add_scalar("train/" + key, val, it)
+    if picture is not None:
+        picture.write(tb_log, it)
+
+
 def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank,
                     tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None, picture=None):
     """One epoch; `accumulated_iter` counts loader iterations (skipped steps included), so the schedule and
@@ -140,45 +179,19 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
             loss = loss * float("nan")
         bad_ranks = flagged_ranks(not bool(torch.isfinite(loss)), device)
         if bad_ranks:
-            stats["skipped"].append(accumulated_iter)
-            logger.warning(f"epoch {epoch} iteration {accumulated_iter}: non-finite loss on rank(s) {bad_ranks}, "
-                           "step skipped on every rank")
+            _skip_step(stats, logger, epoch, accumulated_iter, bad_ranks)
             accumulated_iter += 1
             bar.update()
-            stats["in_a_row"] += 1
-            if stats["in_a_row"] >= MAX_NONFINITE_IN_A_ROW:
-                raise TrainingError(f"{MAX_NONFINITE_IN_A_ROW} non-finite losses in a row; lower OPTIMIZATION.LR "
-                                    "or check the data for broken scans")
             continue
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-        else:
-            loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), optim_cfg.GRAD_NORM_CLIP)
-        if scaler is not None:
-            scaler.step(optimizer)    # skipped by the scaler when a gradient is inf / NaN: the same on every rank
-            scaler.update()
-        else:
-            optimizer.step()
-        getattr(model, "module", model).update_global_step()
+        grad_norm = _optimizer_step(model, optimizer, loss, scaler, optim_cfg.GRAD_NORM_CLIP)
         stats["steps"] += 1
         stats["in_a_row"] = 0
         accumulated_iter += 1
 
         loss_value = loss.item()
         losses.append(loss_value)
-        lr = current_lr(optimizer)
         if rank == 0:
-            bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}")
-            if tb_log is not None:
-                tb_log.add_scalar("train/loss", loss_value, accumulated_iter)
-                tb_log.add_scalar("meta_data/learning_rate", lr, accumulated_iter)
-                tb_log.add_scalar("train/grad_norm", float(grad_norm), accumulated_iter)
-                for key, val in tb_dict.items():
-                    tb_log.add_scalar("train/" + key, val, accumulated_iter)
-            if picture is not None:
-                picture.write(tb_log, accumulated_iter)
+            _log_step(bar, tb_log, picture, optimizer, loss_value, grad_norm, tb_dict, accumulated_iter)
         bar.update()
     bar.close()
     if rank == 0 and tb_log is not None:
