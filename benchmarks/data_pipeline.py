@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_common import add_threads_arg, load_warning, pin_threads  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
-from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
+from pcdet_bevmae.schema import load_config  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
 
@@ -33,7 +33,7 @@ def parse_args():
 
 
 def build(cfg_file, points):
-    cfg = cfg_from_yaml_file(cfg_file)
+    cfg = load_config(cfg_file, validate=False)
     path = Path(points)
     if not (path / "ImageSets").is_dir():
         cfg.DATA_CONFIG.DATASET = "FolderDataset"
@@ -54,19 +54,17 @@ def time_frame(dataset, index):
     data = dataset.point_feature_encoder.forward(data)
     stages["augment"] = time.perf_counter() - t
 
-    by_name = {q.keywords["config"].NAME: q for q in dataset.data_processor.data_processor_queue}
+    processor = dataset.data_processor
     t = time.perf_counter()
-    for name in ("mask_points_and_boxes_outside_range", "shuffle_points"):
-        if name in by_name:
-            data = by_name[name](data_dict=data)
+    data = processor.forward(data, stop_before="transform_points_to_voxels")
     stages["range + shuffle"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    data = by_name["transform_points_to_voxels"](data_dict=data)
+    data = processor.forward(data, start="transform_points_to_voxels", stop_before="bev_mae_masking")
     stages["voxelize"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    data = by_name["bev_mae_masking"](data_dict=data)
+    data = processor.forward(data, start="bev_mae_masking")
     stages["mask + targets"] = time.perf_counter() - t
     return stages, len(data["points"]), len(data["voxels"])
 

@@ -25,13 +25,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from scan_frames import frames_dir  # noqa: E402
 from bench_common import Meter  # noqa: E402
 from step_overhead import voxelized_frames  # noqa: E402
-from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
 from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
 from pcdet_bevmae.models.amp import amp_settings, keep_input_layer_fp32  # noqa: E402
-from pcdet_bevmae.schema import validate_config  # noqa: E402
+from pcdet_bevmae.schema import load_config, validate_config  # noqa: E402
 
 AMP_RTOL = 0.01
 
@@ -48,9 +47,7 @@ def parse_args():
 
 
 def build(cfg_file, points, set_cfgs, device, sparse=False):
-    cfg = cfg_from_yaml_file(cfg_file)
-    if set_cfgs:
-        cfg_from_list(set_cfgs, cfg)
+    cfg = load_config(cfg_file, set_cfgs, validate=False)
     cfg.DATA_CONFIG.DATASET, cfg.DATA_CONFIG.DATA_PATH = "FolderDataset", points
     cfg.MODEL.DECODER.SPARSE = sparse
     validate_config(cfg)

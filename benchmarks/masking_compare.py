@@ -28,12 +28,11 @@ from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spre
 from step_overhead import voxelized_frames  # noqa: E402
 
 from scan_frames import frames_dir  # noqa: E402
-from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
 from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
-from pcdet_bevmae.schema import validate_config  # noqa: E402
+from pcdet_bevmae.schema import load_config, validate_config  # noqa: E402
 
 ABLATIONS = HERE.parent / "cfgs" / "waymo" / "ablations"
 # name: (label, config, MODEL.DECODER overrides, paper time, paper memory)
@@ -59,7 +58,7 @@ def parse_args():
 
 
 def load_cfg(name, decoder_overrides):
-    cfg = cfg_from_yaml_file(ABLATIONS / name)
+    cfg = load_config(ABLATIONS / name, validate=False)
     cfg.MODEL.DECODER.update(decoder_overrides)
     return validate_config(cfg)
 

@@ -135,8 +135,8 @@ def geometry_of(data_cfg):
 
 
 def load_our_cfg(cfg_file):
-    from pcdet_bevmae.config import cfg_from_yaml_file
-    return cfg_from_yaml_file(str(repo_path(cfg_file)))
+    from pcdet_bevmae.schema import load_config
+    return load_config(str(repo_path(cfg_file)), validate=False)
 
 
 def child_official(args, frames, device):
@@ -346,8 +346,8 @@ def child_encoder(args, frames, device):
     from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key
     from pcdet_bevmae.schema import MASKING_STEPS
     cfg, dataset, model, build_optimizer = our_model(args, device)
-    queue = [s for s in dataset.data_processor.data_processor_queue
-             if s.keywords["config"].NAME not in MASKING_STEPS.values()]  # voxels only, nothing masked
+    processor = dataset.data_processor
+    mask_name = next(name for name in processor.step_names if name in MASKING_STEPS.values())
     encoder = torch.nn.Sequential(model.vfe, model.backbone_3d)
     del model
     optimizer = build_optimizer(encoder, cfg.OPTIMIZATION)
@@ -359,8 +359,7 @@ def child_encoder(args, frames, device):
         for j, (frame_id, points) in enumerate(batch_frames):
             data = {"points": points.copy(), "frame_id": frame_id, RNG_KEY: make_rng_key(0, index, j)}
             data = dataset.point_feature_encoder.forward(data)
-            for proc in queue:
-                data = proc(data_dict=data)
+            data = processor.forward(data, stop_before=mask_name)  # voxels only, nothing masked
             data.pop(RNG_KEY, None)
             voxels.append(len(data["voxels"]))
             samples.append(data)

@@ -27,14 +27,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread, tensor_peak  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
-from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
 from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
-from pcdet_bevmae.schema import MASKING_STEPS, validate_config  # noqa: E402
+from pcdet_bevmae.schema import MASKING_STEPS, load_config, validate_config  # noqa: E402
 
 
 def parse_args():
@@ -52,18 +51,19 @@ def parse_args():
 
 
 def voxelized_frames(dataset, count):
-    """Samples processed up to (not including) the masking step, plus that step to run later."""
-    queue = dataset.data_processor.data_processor_queue
-    mask_step = queue[-1]
-    assert mask_step.keywords["config"].NAME in MASKING_STEPS.values(), "the masking step must be the last step"
+    """Samples processed up to (not including) the masking step, plus a function running that step later."""
+    processor = dataset.data_processor
+    mask_name = next(name for name in processor.step_names if name in MASKING_STEPS.values())
+
+    def mask_step(data_dict):
+        return processor.forward(data_dict, start=mask_name)
     frames = []
     for index in range(count):
         data = dataset.get_sample(index % len(dataset))
         data[RNG_KEY] = make_rng_key(0, 0, index)
         data = dataset.data_augmentor.forward(data)
         data = dataset.point_feature_encoder.forward(data)
-        for step in queue[:-1]:
-            data = step(data_dict=data)
+        data = processor.forward(data, stop_before=mask_name)
         frames.append(data)
     return frames, mask_step
 
@@ -72,9 +72,7 @@ def main():
     args = parse_args()
     threads = pin_threads(args.threads)
     device = torch.device(args.device)
-    cfg = cfg_from_yaml_file(args.cfg_file)
-    if args.set_cfgs:
-        cfg_from_list(args.set_cfgs, cfg)
+    cfg = load_config(args.cfg_file, args.set_cfgs, validate=False)
     points = frames_dir(args.points, args.batch_size * 2)
     cfg.DATA_CONFIG.DATASET = "FolderDataset"
     cfg.DATA_CONFIG.DATA_PATH = points
