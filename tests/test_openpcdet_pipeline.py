@@ -34,12 +34,8 @@ from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo import write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine import train_cli  # noqa: E402
 
-# cfgs/demo/ablations/ are the fine-tuning probe's variants of the demo config: they name it as their base, whose
-# own DATA_CONFIG names a base again, which this project's loader follows and OpenPCDet's (one level) does not;
-# they are run by this project's tools only (make probe-ablations).
 PRETRAIN_CFGS = sorted(p.relative_to(REPO).as_posix() for p in (REPO / "cfgs").rglob("*.yaml")
-                       if "dataset_configs" not in p.parts and p.parent.relative_to(REPO).as_posix()
-                       != "cfgs/demo/ablations")
+                       if "dataset_configs" not in p.parts)
 
 
 def _without_base_keys(node):

@@ -1,10 +1,17 @@
-# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations), for
-# this project's tools/train.py (OpenPCDet's config loader follows one _BASE_CONFIG_ level, this one two).
-# Lists replace: a variant that changes the masking step restates DATA_CONFIG.DATA_PROCESSOR.
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
+# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again
+# and restates the demo's keys of it (lists replace wholesale), so both loaders read the same config.
 _BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
 # Coordinate target only, in metres (absolute), no density target.
 
 DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml
+    DATA_PATH: 'data/demo'
+    POINT_CLOUD_RANGE: [-25.6, -25.6, -2, 25.6, 25.6, 4]
+    SAMPLED_INTERVAL: {
+        'train': 1,
+        'test': 1
+    }
     DATA_PROCESSOR:
         - NAME: mask_points_and_boxes_outside_range
           REMOVE_OUTSIDE_BOXES: True
