@@ -89,6 +89,16 @@ def process():
 
 
 @pytest.fixture
+def free_port():
+    """A TCP port of this machine that nothing listens on, for a torch.distributed rendezvous."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture
 def one_thread():
     """Run torch single-threaded: on a 2-core machine shared with other work, OpenMP's spinning threads make
     small sparse-conv steps up to 10x slower and the timing erratic."""

@@ -133,7 +133,7 @@ def test_both_inits_see_the_same_batches(tiny_scenes, tmp_path, monkeypatch, one
 
 def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noqa: F811
     from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
-    from pcdet_bevmae.probe import cli, run
+    from pcdet_bevmae.probe import cli
 
     setup = _setup(tiny_scenes)
     ckpt = tmp_path / "ckpt.pth"

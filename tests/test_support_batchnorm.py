@@ -1,7 +1,6 @@
 """SupportBatchNorm against torch's BatchNorm of the whole zero-filled map, in float64: alone, and over two gloo
 ranks against one BatchNorm of both ranks' positions."""
 import os
-import socket
 
 import torch
 import torch.distributed as dist
@@ -85,15 +84,9 @@ def _worker(rank, port, out_file):
     dist.destroy_process_group()
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_ranks_equal_one_batchnorm_of_both_ranks_positions(tmp_path):
+def test_two_ranks_equal_one_batchnorm_of_both_ranks_positions(tmp_path, free_port):
     out_file = tmp_path / "rank"
-    mp.spawn(_worker, args=(_free_port(), str(out_file)), nprocs=2, join=True)
+    mp.spawn(_worker, args=(free_port, str(out_file)), nprocs=2, join=True)
     ranks = [torch.load(f"{out_file}.{r}", weights_only=True) for r in range(2)]
     cases = [(84, _case(0, 84, 30)), (60, _case(1, 60, 41))]
     weight, bias = _affine(1)

@@ -1,6 +1,5 @@
 """CPU synchronised BatchNorm across two gloo ranks equals plain BatchNorm over the whole batch (float64)."""
 import os
-import socket
 
 import numpy as np
 import torch
@@ -49,15 +48,9 @@ def _worker(rank, port, out_file):
     dist.destroy_process_group()
 
 
-def _free_port():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_two_rank_sync_bn_equals_whole_batch_bn(tmp_path):
+def test_two_rank_sync_bn_equals_whole_batch_bn(tmp_path, free_port):
     out_file = tmp_path / "grads.pt"
-    mp.spawn(_worker, args=(_free_port(), str(out_file)), nprocs=2, join=True)
+    mp.spawn(_worker, args=(free_port, str(out_file)), nprocs=2, join=True)
     synced = torch.load(out_file, weights_only=True)
 
     torch.manual_seed(0)

@@ -1,13 +1,8 @@
-"""`tools/probe.py`'s command line.
+"""`tools/probe.py`'s command line; the protocol and the meaning of each number are in run.py (frozen),
+finetune.py and study.py (--finetune).
 
     python tools/probe.py --cfg_file CFG --data DATA_PATH (--ckpt CKPT | --random | --compare CKPT)
                           [--train_frames N --val_frames M --epochs E --seed S --seeds K] [--set KEY VALUE ...]
-
-Per seed s (S, S+1, ..., S+K-1): the head is initialised and its batches ordered from s; a random encoder is
-drawn from s too (so the random row's spread includes the spread of random inits), while a checkpoint's encoder is
-the same for every seed. Both encoders see the same frames and the same head. With --compare the table also
-holds the paired difference (pre-trained minus random, per seed), and the last line is the pre-trained
-encoder's `probe_map` (mean over classes and over the 1 m and 2 m thresholds).
 """
 import argparse
 import json

@@ -1,7 +1,4 @@
-"""The frozen-encoder probe protocol (the command line: cli.py).
-
-    python tools/probe.py --cfg_file CFG --data DATA_PATH (--ckpt CKPT | --random | --compare CKPT)
-                          [--train_frames N --val_frames M --epochs E --seed S --seeds K] [--set KEY VALUE ...]
+"""The frozen-encoder probe protocol (its command line: cli.py).
 
 Per seed s (S, S+1, ..., S+K-1): the head is initialised and its batches ordered from s; a random encoder is
 drawn from s too (so the random row's spread includes the spread of random inits), while a checkpoint's encoder is

@@ -147,6 +147,16 @@ def sweep_table(records, points, seeds, class_names):
     return "\n".join(rows), summary
 
 
+def _frames_axis(axis, frames, ylabel, title):
+    axis.set_xscale("log", base=2)
+    axis.set_xticks(frames, [str(v) for v in frames])
+    axis.set_xlabel("labelled frames (fine-tuning)")
+    axis.set_ylabel(ylabel)
+    axis.set_title(title)
+    axis.grid(alpha=0.3)
+    axis.legend()
+
+
 def plot_sweep(summary, path, title):
     import matplotlib
 
@@ -160,24 +170,12 @@ def plot_sweep(summary, path, title):
         mean = [s[key][0] for s in summary]
         ax.plot(x, mean, "o-", color=color, label=label)
         ax.fill_between(x, [s[key][2] for s in summary], [s[key][3] for s in summary], color=color, alpha=0.2)
-    ax.set_xscale("log", base=2)
-    ax.set_xticks(x, [str(v) for v in x])
-    ax.set_xlabel("labelled frames (fine-tuning)")
-    ax.set_ylabel("probe_map on held-out frames")
-    ax.set_title("fine-tuned: mean over seeds, 95 % interval")
-    ax.grid(alpha=0.3)
-    ax.legend()
+    _frames_axis(ax, x, "probe_map on held-out frames", "fine-tuned: mean over seeds, 95 % interval")
     d = [s["difference"] for s in summary]
     bx.axhline(0, color="black", lw=0.8)
     bx.plot(x, [v[0] for v in d], "o-", color="tab:green", label="pre-trained - random (paired)")
     bx.fill_between(x, [v[2] for v in d], [v[3] for v in d], color="tab:green", alpha=0.2, label="95 % interval")
-    bx.set_xscale("log", base=2)
-    bx.set_xticks(x, [str(v) for v in x])
-    bx.set_xlabel("labelled frames (fine-tuning)")
-    bx.set_ylabel("probe_map difference")
-    bx.set_title("paired difference")
-    bx.grid(alpha=0.3)
-    bx.legend()
+    _frames_axis(bx, x, "probe_map difference", "paired difference")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
