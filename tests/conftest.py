@@ -106,7 +106,7 @@ class DetectorDataset:
     def __init__(self, cfg):
         from types import SimpleNamespace
 
-        from pcdet_bevmae.transfer import grid_of
+        from pcdet_bevmae.geometry import grid_of
 
         data = cfg.DATA_CONFIG
         self.class_names = list(cfg.CLASS_NAMES)

@@ -111,9 +111,8 @@ def test_find_resume_skips_truncated_newest(tmp_path, caplog):
     assert path == good and state["epoch"] == 2
     assert any(r.levelno == logging.WARNING and bad in r.getMessage() for r in caplog.records)
 
-    write(tmp_path, "latest_model.pth", 2, 25)
-    assert find_resume_checkpoint(tmp_path)[0].endswith("latest_model.pth")
-    write(tmp_path, "latest_model.pth", 1, 15)
+    # only checkpoint_epoch_<N>.pth files are candidates, whatever another file in the folder holds
+    write(tmp_path, "latest_model.pth", 9, 90)
     assert find_resume_checkpoint(tmp_path)[0] == good
 
 

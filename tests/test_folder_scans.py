@@ -299,7 +299,7 @@ def test_a_folder_source_of_a_combined_dataset_takes_columns(tmp_path):
 def test_the_generic_four_column_config_fits_the_encoder_and_trains(tmp_path):
     """cfgs/folder/bevmae_pretrain.yaml: +-75.2 m, z -5..3, 0.1 x 0.1 x 0.2 m -> 1504 x 1504 x 40 voxels (by hand:
     150.4 / 0.1, 8 / 0.2), 188 x 188 BEV cells of 0.8 m; one epoch at that geometry on 4-column scans."""
-    from pcdet_bevmae.transfer import grid_of
+    from pcdet_bevmae.geometry import grid_of
 
     cfg = validate_config(cfg_from_yaml_file(REPO / "cfgs" / "folder" / "bevmae_pretrain.yaml"))
     data = cfg.DATA_CONFIG

@@ -24,8 +24,9 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.compat.openpcdet import check_transfer
 from pcdet_bevmae.engine.checkpoint import CheckpointError
-from pcdet_bevmae.transfer import TransferError, check_transfer
+from pcdet_bevmae.transfer import TransferError
 
 
 def parse_args(argv=None):

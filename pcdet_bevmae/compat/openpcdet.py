@@ -267,3 +267,30 @@ def use_reporting_loader(pretrained_path, strict=True):
     def restore():
         Detector3DTemplate.load_params_from_file = original
     return restore
+
+
+# ----------------------------------------------------------------------------------------------------------
+# check_transfer with OpenPCDet's encoder classes
+
+
+def encoder_classes(builder="auto"):
+    """(vfe classes, backbone_3d classes, source name): OpenPCDet's when it is usable (builder auto/openpcdet),
+    else the project's (builder auto/project)."""
+    from ..transfer import TransferError, project_registries
+
+    if builder not in ("auto", "openpcdet", "project"):
+        raise ValueError(f"builder {builder!r}: auto, openpcdet or project")
+    if builder != "project":
+        if available():
+            vfe, backbones = encoder_registries()
+            return vfe, backbones, "OpenPCDet"
+        if builder == "openpcdet":
+            raise TransferError(f"OpenPCDet is not usable here: {unavailable_reason()}")
+    return project_registries()
+
+
+def check_transfer(ckpt, cfg_file, base_dir=None, builder="auto", out=print, max_lines=30):
+    """`transfer.check_transfer` with the encoder classes `encoder_classes(builder)` picks."""
+    from ..transfer import check_transfer as check
+
+    return check(ckpt, cfg_file, base_dir=base_dir, builder=encoder_classes(builder), out=out, max_lines=max_lines)

@@ -1,7 +1,12 @@
-"""Saving, finding and loading checkpoints.
+"""Saving, finding and loading checkpoints, and the one way weights of a checkpoint are matched to a model.
 
 A checkpoint holds only tensors and plain Python values, so `torch.load(path, weights_only=True)`
 reads it without running any pickled code.
+
+`plan_transfer` says, for every weight of a model, whether a state dict updates it (same name and shape, or a
+spconv 1.x layout that converts) and why not otherwise; `apply_plan` loads a plan in memory. Every load goes
+through them: `load_pretrained` (--pretrained_model), `load_model_state` (resume), the detector loader of
+`transfer`, `check_transfer`, and the probe's encoder.
 """
 import logging
 import os
@@ -19,7 +24,8 @@ from ..version import __version__
 
 _LOG = logging.getLogger(__name__)
 _EPOCH_FILE = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
-LATEST_NAME = "latest_model.pth"
+SPCONV1_TO_NATIVE = "spconv 1.x [kD,kH,kW,in,out] -> [kD,kH,kW,out,in]"
+SPCONV1_TO_KRSC = "spconv 1.x [kD,kH,kW,in,out] -> KRSC [out,kD,kH,kW,in]"
 
 
 class CheckpointError(RuntimeError):
@@ -28,7 +34,7 @@ class CheckpointError(RuntimeError):
         self.filename = filename
 
 
-def _unwrap(model):
+def unwrap_model(model):
     if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
         return model.module
     return model
@@ -62,7 +68,7 @@ def checkpoint_state(model, optimizer=None, epoch=None, it=None):
     return {
         "epoch": None if epoch is None else int(epoch),
         "it": None if it is None else int(it),
-        "model_state": _plain(_unwrap(model).state_dict(), "model_state"),
+        "model_state": _plain(unwrap_model(model).state_dict(), "model_state"),
         "optimizer_state": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"),
         "version": "pcdet_bevmae+" + __version__,
     }
@@ -192,42 +198,137 @@ def load_checkpoint(filename, map_location="cpu"):
     return state
 
 
-def _progress(state):
-    return tuple(v if isinstance(v, int) else -1 for v in (state.get("it"), state.get("epoch")))
-
-
 def find_resume_checkpoint(ckpt_dir, logger=None):
-    """(path, state) of the most advanced checkpoint in `ckpt_dir` that loads, else (None, None).
-
-    The newest readable checkpoint_epoch_<N>.pth competes with latest_model.pth by the `it` (then
-    `epoch`) they store; unreadable files are skipped with a warning.
-    """
+    """(path, state) of the newest checkpoint_epoch_<N>.pth in `ckpt_dir` that loads (highest N, then latest
+    mtime), else (None, None); unreadable files are skipped with a warning."""
     logger = logger or _LOG
-
-    def try_load(path):
+    for path in checkpoint_files(ckpt_dir):
         try:
-            return load_checkpoint(path)
+            return path, load_checkpoint(path)
         except (CheckpointError, OSError) as e:
             logger.warning("Skipping checkpoint that does not load: %s", e)
-            return None
+    return None, None
 
-    best_path, best = None, None
-    for path in checkpoint_files(ckpt_dir):
-        best = try_load(path)
-        if best is not None:
-            best_path = path
-            break
-    latest_path = os.path.join(ckpt_dir, LATEST_NAME)
-    if os.path.isfile(latest_path):
-        latest = try_load(latest_path)
-        if latest is not None and (best is None or _progress(latest) > _progress(best)):
-            best_path, best = latest_path, latest
-    return best_path, best
+
+# ----------------------------------------------------------------------------------------------------------
+# Matching a state dict to a model
+
+
+def top_module(key):
+    return key.split(".", 1)[0]
+
+
+def shape_of(value):
+    return tuple(value.shape) if hasattr(value, "shape") else None
+
+
+def spconv_weight_keys(model):
+    """State-dict keys of the weights of every spconv convolution in `model`."""
+    try:
+        from spconv.pytorch.conv import SparseConvolution
+    except ImportError:  # pragma: no cover - spconv is a dependency
+        return set()
+    return {(f"{name}.weight" if name else "weight") for name, module in unwrap_model(model).named_modules()
+            if isinstance(module, SparseConvolution)}
+
+
+def convert_spconv1(value, expected_shape):
+    """A spconv 1.x weight [kD,kH,kW,in,out] in the model's layout, as OpenPCDet's loader converts it.
+
+    Returns (tensor, description), or None when neither conversion gives `expected_shape`.
+    """
+    if not isinstance(value, torch.Tensor) or value.dim() != 5:
+        return None
+    native = value.transpose(-1, -2)
+    if tuple(native.shape) == tuple(expected_shape):
+        return native.contiguous(), SPCONV1_TO_NATIVE
+    krsc = value.permute(4, 0, 1, 2, 3)
+    if tuple(krsc.shape) == tuple(expected_shape):
+        return krsc.contiguous(), SPCONV1_TO_KRSC
+    return None
+
+
+@dataclass
+class KeyPlan:
+    key: str
+    status: str  # load | convert | mismatch | missing
+    expected: tuple
+    found: tuple = None
+    note: str = ""
+
+    @property
+    def updated(self):
+        return self.status in ("load", "convert")
+
+
+@dataclass
+class TransferPlan:
+    entries: list = field(default_factory=list)       # one KeyPlan per model key, in model order
+    unexpected: list = field(default_factory=list)    # (key, shape) of checkpoint keys the model lacks
+    converted: dict = field(default_factory=dict)     # key -> tensor in the model's layout
+
+    def with_status(self, *statuses, prefixes=None):
+        return [e for e in self.entries if e.status in statuses
+                and (prefixes is None or top_module(e.key) in prefixes)]
+
+    def not_updated(self, prefixes=None):
+        return self.with_status("mismatch", "missing", prefixes=prefixes)
+
+    def per_prefix(self, prefixes=None):
+        """prefix -> (updated, total), for the given prefixes or all of the model's, in model order."""
+        order = list(prefixes) if prefixes is not None else list(dict.fromkeys(top_module(e.key)
+                                                                                for e in self.entries))
+        counts = OrderedDict((p, [0, 0]) for p in order)
+        for e in self.entries:
+            p = top_module(e.key)
+            if p in counts:
+                counts[p][1] += 1
+                counts[p][0] += e.updated
+        return OrderedDict((p, tuple(v)) for p, v in counts.items())
+
+
+def plan_transfer(target_state, source_state, spconv_keys=()):
+    """What loading `source_state` into a model with `target_state` would do, key by key."""
+    plan = TransferPlan(unexpected=[(k, shape_of(v)) for k, v in source_state.items() if k not in target_state])
+    for key, value in target_state.items():
+        expected = shape_of(value)
+        if key not in source_state:
+            plan.entries.append(KeyPlan(key, "missing", expected))
+            continue
+        found = shape_of(source_state[key])
+        if found == expected:
+            plan.entries.append(KeyPlan(key, "load", expected, found))
+            continue
+        converted = convert_spconv1(source_state[key], expected) if key in spconv_keys else None
+        if converted is not None:
+            plan.converted[key] = converted[0]
+            plan.entries.append(KeyPlan(key, "convert", expected, found, converted[1]))
+        else:
+            plan.entries.append(KeyPlan(key, "mismatch", expected, found))
+    return plan
+
+
+def apply_plan(model, plan, source, everything=False, strict=False):
+    """Load `plan` into `model` in memory: the tensors it updates, spconv 1.x ones converted. With `everything`,
+    every key of `source` goes to torch's load_state_dict (`strict` then refuses a missing or unexpected key, and
+    torch always refuses a misshapen one), as a resume wants. Returns torch's (missing_keys, unexpected_keys)."""
+    model = unwrap_model(model)
+    if not everything:
+        values = {e.key: plan.converted.get(e.key, source.get(e.key)) for e in plan.entries if e.updated}
+        return model.load_state_dict(values, strict=False)
+    values = source
+    if plan.converted:
+        values = OrderedDict((k, plan.converted.get(k, v)) for k, v in source.items())
+        if hasattr(source, "_metadata"):  # per-module versions, which load_state_dict reads
+            values._metadata = source._metadata
+    return model.load_state_dict(values, strict=strict)
 
 
 def load_model_state(model, state_dict, strict=True, logger=None):
     """Load a full state dict for resuming; returns torch's (missing_keys, unexpected_keys)."""
-    result = _unwrap(model).load_state_dict(state_dict, strict=strict)
+    model = unwrap_model(model)
+    plan = plan_transfer(model.state_dict(), state_dict, spconv_weight_keys(model))
+    result = apply_plan(model, plan, state_dict, everything=True, strict=strict)
     logger = logger or _LOG
     for key in result.missing_keys:
         logger.warning("Missing from checkpoint: %s", key)
@@ -245,60 +346,58 @@ class LoadReport:
     per_prefix: dict = field(default_factory=dict)  # prefix -> (loaded, total)
 
 
-def _shape(value):
-    return tuple(value.shape) if hasattr(value, "shape") else None
+def _log_plan(plan, report, prefixes, logger):
+    for entry in plan.with_status("convert"):
+        logger.info("Converted %s from %s to %s (%s)", entry.key, entry.found, entry.expected, entry.note)
+    for prefix, counts in plan.per_prefix(prefixes).items():
+        report.per_prefix[prefix] = counts
+        (logger.info if counts[1] else logger.warning)("%s: %d/%d", prefix, *counts)
+    for entry in plan.not_updated():
+        logger.info("Not updated weight %s: expected shape %s, found %s",
+                    entry.key, entry.expected, "absent" if entry.status == "missing" else entry.found)
+    if report.unexpected:
+        logger.info("Ignored %d checkpoint keys not in the model: %s",
+                    len(report.unexpected), ", ".join(report.unexpected))
 
 
-def _prefix(key):
-    return key.split(".", 1)[0]
+def load_planned(model, plan, source, filename, logger=None, strict=False, report_prefixes=None):
+    """Report a plan and load it into `model`: the steps every load of pre-trained weights shares.
+
+    Logs each spconv 1.x conversion, loaded/total per top-level module (all of the model's unless
+    `report_prefixes` is given), each weight not updated and the checkpoint keys the model lacks; with
+    strict=True raises ValueError, before changing the model, when a key under those prefixes would not be
+    updated. `filename` only names the checkpoint in the messages.
+    """
+    logger = logger or _LOG
+    report = LoadReport(loaded=[e.key for e in plan.entries if e.updated],
+                        missing=[e.key for e in plan.with_status("missing")],
+                        mismatched=[(e.key, e.expected, e.found) for e in plan.with_status("mismatch")],
+                        unexpected=[k for k, _ in plan.unexpected])
+    prefixes = report_prefixes if report_prefixes is not None else list(plan.per_prefix())
+    _log_plan(plan, report, prefixes, logger)
+    not_updated = plan.not_updated(prefixes)
+    if strict and not_updated:
+        lines = [f"  {e.key}: expected shape {e.expected}, found {'absent' if e.status == 'missing' else e.found}"
+                 for e in not_updated]
+        header = f"{len(not_updated)} weights not updated from {os.fspath(filename)}:"
+        raise ValueError("\n".join([header] + lines))
+    apply_plan(model, plan, source)
+    logger.info("==> Done (loaded %d/%d)", len(report.loaded), len(plan.entries))
+    return report
 
 
 def load_pretrained(model, filename, logger=None, strict=False, report_prefixes=None):
-    """Copy the tensors of `filename` whose name and shape match into `model`.
+    """Copy the tensors of `filename` whose name and shape match into `model` (spconv 1.x weights converted).
 
     Per top-level module prefix (all of the model's unless `report_prefixes` is given) logs
     loaded/total; with strict=True raises ValueError, before changing the model, when a key under
     those prefixes would not be updated.
     """
-    logger = logger or _LOG
-    model = _unwrap(model)
+    model = unwrap_model(model)
     raw = _read(filename, "cpu")
     source = raw["model_state"] if isinstance(raw, dict) and "model_state" in raw else raw
     if not isinstance(source, dict):
         raise CheckpointError(os.fspath(filename), "holds neither 'model_state' nor a state dict")
-
-    target = model.state_dict()
-    report = LoadReport(unexpected=[k for k in source if k not in target])
-    for key, value in target.items():
-        if key not in source:
-            report.missing.append(key)
-        elif _shape(source[key]) != _shape(value):
-            report.mismatched.append((key, _shape(value), _shape(source[key])))
-        else:
-            report.loaded.append(key)
-
-    prefixes = report_prefixes if report_prefixes is not None else list(dict.fromkeys(map(_prefix, target)))
-    loaded = set(report.loaded)
-    for prefix in prefixes:
-        keys = [k for k in target if _prefix(k) == prefix]
-        report.per_prefix[prefix] = (sum(k in loaded for k in keys), len(keys))
-        (logger.info if keys else logger.warning)("%s: %d/%d", prefix, *report.per_prefix[prefix])
-
-    found = {k: "absent" for k in report.missing}
-    found.update({k: found_shape for k, _, found_shape in report.mismatched})
-    not_updated = [k for k in target if k in found and _prefix(k) in prefixes]
-    for key in target:
-        if key in found:
-            logger.info("Not updated weight %s: expected shape %s, found %s",
-                        key, _shape(target[key]), found[key])
-    if report.unexpected:
-        logger.info("Ignored %d checkpoint keys not in the model: %s",
-                    len(report.unexpected), ", ".join(report.unexpected))
-    if strict and not_updated:
-        lines = [f"  {k}: expected shape {_shape(target[k])}, found {found[k]}" for k in not_updated]
-        header = f"{len(not_updated)} weights not updated from {os.fspath(filename)}:"
-        raise ValueError("\n".join([header] + lines))
-
-    model.load_state_dict({k: source[k] for k in report.loaded}, strict=False)
-    logger.info("==> Done (loaded %d/%d)", len(report.loaded), len(target))
-    return report
+    plan = plan_transfer(model.state_dict(), source, spconv_weight_keys(model))
+    return load_planned(model, plan, source, filename, logger=logger, strict=strict,
+                        report_prefixes=report_prefixes)

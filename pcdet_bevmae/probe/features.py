@@ -26,12 +26,12 @@ import torch
 
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
-from ..engine.checkpoint import load_checkpoint
+from ..engine.checkpoint import apply_plan, load_checkpoint, plan_transfer, spconv_weight_keys, top_module
 from ..engine.trainer import load_data_to_device
 from ..schema import MASKING_STEPS
 
 MASKING_STEP_NAMES = tuple(MASKING_STEPS.values())
-ENCODER_PREFIXES = ("vfe.", "backbone_3d.", "map_to_bev_module.")
+ENCODER_PREFIXES = ("vfe", "backbone_3d", "map_to_bev_module")
 
 
 class ProbeError(ValueError):
@@ -215,24 +215,24 @@ def encoder_modules(model):
 
 
 def load_encoder_weights(model, ckpt_path, logger=None):
-    """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model`; every
-    backbone_3d weight must be there with its shape. Returns the number of tensors loaded."""
+    """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model` (spconv 1.x
+    weights converted); every backbone_3d weight must be there with its shape. Returns the number of tensors
+    loaded."""
     state = load_checkpoint(ckpt_path)["model_state"]
-    target = model.state_dict()
-    wanted = {k: v for k, v in target.items() if k.startswith(ENCODER_PREFIXES)}
-    missing = [k for k in wanted if k.startswith("backbone_3d.") and k not in state]
-    mismatched = [(k, tuple(wanted[k].shape), tuple(state[k].shape)) for k in wanted
-                  if k in state and tuple(state[k].shape) != tuple(wanted[k].shape)]
+    wanted = {k: v for k, v in model.state_dict().items() if top_module(k) in ENCODER_PREFIXES}
+    plan = plan_transfer(wanted, state, spconv_weight_keys(model))
+    missing = [e.key for e in plan.with_status("missing", prefixes=("backbone_3d",))]
+    mismatched = [(e.key, e.expected, e.found) for e in plan.with_status("mismatch")]
     if missing or mismatched:
         lines = [f"  {k}: absent" for k in missing[:5]] + [f"  {k}: model {a}, checkpoint {b}"
                                                           for k, a, b in mismatched[:5]]
         raise ProbeError(f"{ckpt_path}: {len(missing)} encoder weights missing and {len(mismatched)} of another "
                          "shape; the checkpoint does not fit the encoder of --cfg_file:\n" + "\n".join(lines))
-    loaded = {k: state[k] for k in wanted if k in state}
-    model.load_state_dict(loaded, strict=False)
+    apply_plan(model, plan, state)
+    loaded = sum(e.updated for e in plan.entries)
     if logger is not None:
-        logger(f"loaded {len(loaded)}/{len(wanted)} encoder tensors from {ckpt_path}")
-    return len(loaded)
+        logger(f"loaded {loaded}/{len(wanted)} encoder tensors from {ckpt_path}")
+    return loaded
 
 
 def freeze(model):
