@@ -1,10 +1,12 @@
 """Pre-trained weights → detectors without OpenPCDet: key tables, check_transfer, export, the reporting loader,
 the nuScenes pre-training configs, and detector configs refused with a clear message."""
+import ast
 import hashlib
 import logging
 import os
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +18,10 @@ from torch import nn
 
 from pcdet_bevmae.compat import finetune, openpcdet
 from pcdet_bevmae.config import cfg_from_yaml_file
-from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+from pcdet_bevmae.engine.checkpoint import checkpoint_state, load_model_state, load_pretrained, save_checkpoint
 from pcdet_bevmae.models import BACKBONES_3D, BEVMAE, build_network
 from pcdet_bevmae.models.vfe import MeanVFE
+from pcdet_bevmae.probe import features as probe_features
 from pcdet_bevmae.schema import validate_config
 from pcdet_bevmae.transfer import (
     FIRST_LAYER_KEY, PretrainedLoadError, TransferError, check_transfer, describe_encoder, export_backbone,
@@ -567,3 +570,200 @@ def test_check_transfer_says_why_a_four_feature_checkpoint_misses_a_five_feature
     assert code == 0, text
     exported = torch.load(tmp_path / "backbone_5ch.pth", weights_only=True)["model_state"][FIRST_LAYER_KEY]
     assert torch.equal(exported[..., :4], model.state_dict()[FIRST_LAYER_KEY]) and not exported[..., 4].any()
+
+
+# --------------------------------------------------------------------------------------------- one planner
+
+
+class HandDetector(nn.Module):
+    """vfe (Linear 2->2), backbone_3d (SubMConv3d 2->4, no bias, then BatchNorm1d(4)), map_to_bev_module
+    (Linear 3->2), dense_head (Linear 2->1)."""
+
+    def __init__(self):
+        import spconv.pytorch as spconv
+
+        super().__init__()
+        self.vfe = nn.Linear(2, 2)
+        self.backbone_3d = nn.Sequential(spconv.SubMConv3d(2, 4, 3, bias=False, indice_key="subm"), nn.BatchNorm1d(4))
+        self.map_to_bev_module = nn.Linear(3, 2)
+        self.dense_head = nn.Linear(2, 1)
+
+
+CONV = "backbone_3d.0.weight"
+SPCONV1_CONV = torch.arange(3 * 3 * 3 * 2 * 4, dtype=torch.float32).reshape(3, 3, 3, 2, 4)  # [kD,kH,kW,in,out]
+
+
+def hand_state():
+    """A pre-trained checkpoint written by hand: the conv weight in spconv 1.x layout, map_to_bev_module.weight of
+    another shape, no dense_head, one decoder weight the detector does not have."""
+    return {
+        "vfe.weight": torch.full((2, 2), 1.0), "vfe.bias": torch.full((2,), 2.0),
+        CONV: SPCONV1_CONV.clone(),
+        "backbone_3d.1.weight": torch.full((4,), 3.0), "backbone_3d.1.bias": torch.full((4,), 4.0),
+        "backbone_3d.1.running_mean": torch.full((4,), 5.0), "backbone_3d.1.running_var": torch.full((4,), 6.0),
+        "backbone_3d.1.num_batches_tracked": torch.tensor(7),
+        "map_to_bev_module.weight": torch.zeros(2, 4), "map_to_bev_module.bias": torch.full((2,), 8.0),
+        "bevmae_decoder.weight": torch.ones(1),
+    }
+
+
+def expected_conv():
+    """spconv 2.x keeps [out,kD,kH,kW,in]: out-channel o, tap (d,h,w), in-channel i is the 1.x [d,h,w,i,o]."""
+    out = torch.empty(4, 3, 3, 3, 2)
+    for o in range(4):
+        for i in range(2):
+            out[o, ..., i] = SPCONV1_CONV[..., i, o]
+    return out
+
+
+@pytest.fixture
+def no_temp_files(tmp_path, monkeypatch):
+    """Fails a test that writes a temporary file or directory, or saves anything with torch."""
+    temp = tmp_path / "tempdir"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a weight load wrote a file")
+    for name in ("mkstemp", "mkdtemp", "NamedTemporaryFile", "TemporaryFile", "TemporaryDirectory"):
+        monkeypatch.setattr(tempfile, name, refuse)
+    yield temp
+    assert not list(temp.iterdir())
+
+
+@pytest.fixture
+def hand_ckpt(tmp_path):
+    path = tmp_path / "hand.pth"
+    save_checkpoint({"model_state": hand_state(), "version": "hand"}, path)
+    return path
+
+
+def assert_hand_loaded(model, vfe=True):
+    state = model.state_dict()
+    assert torch.equal(state[CONV], expected_conv())
+    assert torch.equal(state["backbone_3d.1.running_var"], torch.full((4,), 6.0))
+    assert int(state["backbone_3d.1.num_batches_tracked"]) == 7
+    assert torch.equal(state["vfe.weight"], torch.full((2, 2), 1.0)) is vfe
+
+
+CONVERTED_LINE = (f"Converted {CONV} from (3, 3, 3, 2, 4) to (4, 3, 3, 3, 2) "
+                  "(spconv 1.x [kD,kH,kW,in,out] -> KRSC [out,kD,kH,kW,in])")
+NOT_UPDATED_LINES = [
+    "Not updated weight map_to_bev_module.weight: expected shape (2, 3), found (2, 4)",
+    "Not updated weight dense_head.weight: expected shape (1, 2), found absent",
+    "Not updated weight dense_head.bias: expected shape (1,), found absent",
+    "Ignored 1 checkpoint keys not in the model: bevmae_decoder.weight",
+    "==> Done (loaded 9/12)",
+]
+
+
+def test_detector_loader_converts_in_memory_and_reports_per_module(hand_ckpt, no_temp_files, monkeypatch):
+    monkeypatch.setattr(torch, "save", lambda *a, **k: pytest.fail("the loader saved a file"))
+    before = sorted(os.listdir(hand_ckpt.parent))
+    model = HandDetector()
+    logger, lines = capture()
+    report = load_encoder_weights(model, hand_ckpt, logger=logger)
+    assert lines == [f"==> Loading pre-trained weights from {hand_ckpt} (version: hand)",
+                     "map_to_bev_module: 1/2", "dense_head: 0/2", CONVERTED_LINE, "vfe: 2/2", "backbone_3d: 6/6",
+                     *NOT_UPDATED_LINES]
+    assert_hand_loaded(model)
+    assert report.per_prefix == {"vfe": (2, 2), "backbone_3d": (6, 6)}
+    assert sorted(os.listdir(hand_ckpt.parent)) == before
+
+
+def test_pretraining_loader_converts_in_memory_and_reports_every_module(hand_ckpt, no_temp_files, monkeypatch):
+    monkeypatch.setattr(torch, "save", lambda *a, **k: pytest.fail("the loader saved a file"))
+    model = HandDetector()
+    logger, lines = capture()
+    report = load_pretrained(model, hand_ckpt, logger=logger)
+    assert lines == [CONVERTED_LINE, "vfe: 2/2", "backbone_3d: 6/6", "map_to_bev_module: 1/2", "dense_head: 0/2",
+                     *NOT_UPDATED_LINES]
+    assert_hand_loaded(model)
+    assert report.mismatched == [("map_to_bev_module.weight", (2, 3), (2, 4))]
+    assert report.missing == ["dense_head.weight", "dense_head.bias"]
+    with pytest.raises(ValueError, match="3 weights not updated from"):
+        load_pretrained(HandDetector(), hand_ckpt, logger=logger, strict=True)
+
+
+def test_resume_converts_in_memory_and_stays_exact(tmp_path, no_temp_files):
+    state = {k: v for k, v in hand_state().items() if not k.startswith(("bevmae_decoder", "map_to_bev_module"))}
+    state.update({"map_to_bev_module.weight": torch.zeros(2, 3), "map_to_bev_module.bias": torch.zeros(2),
+                  "dense_head.weight": torch.zeros(1, 2), "dense_head.bias": torch.zeros(1)})
+    model = HandDetector()
+    result = load_model_state(model, state, strict=True)
+    assert result.missing_keys == [] and result.unexpected_keys == []
+    assert_hand_loaded(model)
+    del state["dense_head.bias"]
+    with pytest.raises(RuntimeError, match="dense_head.bias"):
+        load_model_state(HandDetector(), state, strict=True)
+
+
+def test_probe_needs_every_backbone_weight_and_converts_in_memory(tmp_path, no_temp_files):
+    state = hand_state()
+    state["map_to_bev_module.weight"] = torch.zeros(2, 3)
+    full = tmp_path / "full.pth"
+    save_checkpoint({"model_state": state}, full)
+    model = HandDetector()
+    messages = []
+    assert probe_features.load_encoder_weights(model, full, logger=messages.append) == 10
+    assert messages == [f"loaded 10/10 encoder tensors from {full}"]
+    assert_hand_loaded(model)
+
+    no_vfe = tmp_path / "no_vfe.pth"  # vfe weights may be absent (a parameter-free VFE has none)
+    save_checkpoint({"model_state": {k: v for k, v in state.items() if not k.startswith("vfe.")}}, no_vfe)
+    model = HandDetector()
+    assert probe_features.load_encoder_weights(model, no_vfe) == 8
+    assert_hand_loaded(model, vfe=False)
+
+    no_bn = tmp_path / "no_bn.pth"  # every backbone_3d weight must be there
+    save_checkpoint({"model_state": {k: v for k, v in state.items() if k != "backbone_3d.1.running_var"}}, no_bn)
+    with pytest.raises(probe_features.ProbeError, match=r"1 encoder weights missing and 0 of another shape") as err:
+        probe_features.load_encoder_weights(HandDetector(), no_bn)
+    assert "  backbone_3d.1.running_var: absent" in str(err.value)
+
+    wrong = tmp_path / "wrong.pth"  # an encoder weight of another shape, under any of the three prefixes
+    save_checkpoint({"model_state": hand_state()}, wrong)
+    with pytest.raises(probe_features.ProbeError, match="0 encoder weights missing and 1 of another shape") as err:
+        probe_features.load_encoder_weights(HandDetector(), wrong)
+    assert "  map_to_bev_module.weight: model (2, 3), checkpoint (2, 4)" in str(err.value)
+
+
+def _package_imports():
+    """module -> the package modules it imports (lazy imports inside functions included)."""
+    root = REPO / "pcdet_bevmae"
+    modules = {}
+    for path in root.rglob("*.py"):
+        parts = list(path.relative_to(REPO).with_suffix("").parts)
+        is_package = parts[-1] == "__init__"
+        modules[".".join(parts[:-1] if is_package else parts)] = (path, is_package)
+    graph = {}
+    for name, (path, is_package) in modules.items():
+        package = name if is_package else name.rsplit(".", 1)[0]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
+                target = ".".join(base + ([node.module] if node.module else []))
+                for alias in node.names:
+                    found.add(f"{target}.{alias.name}" if f"{target}.{alias.name}" in modules else target)
+            elif isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+        graph[name] = {m for m in found if m in modules and m not in (name, "pcdet_bevmae")}
+    return graph
+
+
+@pytest.mark.parametrize("module", ["pcdet_bevmae.transfer", "pcdet_bevmae.transfer.check",
+                                    "pcdet_bevmae.transfer.load", "pcdet_bevmae.compat.openpcdet",
+                                    "pcdet_bevmae.engine.checkpoint", "pcdet_bevmae.engine.weights",
+                                    "pcdet_bevmae.probe.features"])
+def test_no_import_cycle_through_the_weight_loaders(module):
+    graph = _package_imports()
+    seen, todo = set(), list(graph[module])
+    while todo:
+        current = todo.pop()
+        if current == module:
+            pytest.fail(f"{module} imports a module that imports it back")
+        if current not in seen:
+            seen.add(current)
+            todo.extend(graph[current])
+    assert "pcdet_bevmae.compat.openpcdet" not in graph["pcdet_bevmae.transfer.check"]

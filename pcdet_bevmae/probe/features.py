@@ -26,8 +26,9 @@ import torch
 
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
-from ..engine.checkpoint import apply_plan, load_checkpoint, plan_transfer, spconv_weight_keys, top_module
+from ..engine.checkpoint import load_checkpoint
 from ..engine.trainer import load_data_to_device
+from ..engine.weights import apply_plan, plan_transfer, spconv_weight_keys, top_module
 from ..schema import MASKING_STEPS
 
 MASKING_STEP_NAMES = tuple(MASKING_STEPS.values())

@@ -9,14 +9,14 @@
   request (tools/export_pretrained.py); features.py names those channels.
 - encoder.py: which encoder a state dict holds, and the hints that say why one does not fit a detector.
 
-Which weights load, and how, is decided once, by `engine.checkpoint.plan_transfer` (names, shapes, spconv 1.x
-layouts) and applied in memory by `engine.checkpoint.apply_plan`.
+Which weights load, and how, is decided once, by `engine.weights.plan_transfer` (names, shapes, spconv 1.x
+layouts) and applied in memory by `engine.weights.apply_plan`.
 
 Nothing here imports OpenPCDet or `compat`: the VFE / encoder classes come from the caller
 (`compat.openpcdet.encoder_classes` picks OpenPCDet's when it is installed, else the project's).
 """
-from ..engine.checkpoint import (SPCONV1_TO_KRSC, SPCONV1_TO_NATIVE, KeyPlan, TransferPlan, apply_plan,
-                                 convert_spconv1, plan_transfer, spconv_weight_keys)
+from ..engine.weights import (SPCONV1_TO_KRSC, SPCONV1_TO_NATIVE, KeyPlan, TransferPlan, apply_plan,
+                              convert_spconv1, plan_transfer, spconv_weight_keys)
 from .check import EncoderStub, build_encoder, check_transfer, project_registries
 from .encoder import (ENCODER_PREFIXES, FIRST_LAYER_KEY, XYZ, PretrainedLoadError, TransferError, describe_encoder,
                       encoder_prefixes_of, first_layer_hint, format_encoder, input_channel_order, mismatch_hints)

@@ -2,7 +2,8 @@
 from torch import nn
 
 from ..config import ConfigError
-from ..engine.checkpoint import load_checkpoint, plan_transfer, spconv_weight_keys
+from ..engine.checkpoint import load_checkpoint
+from ..engine.weights import plan_transfer, spconv_weight_keys
 from ..geometry import GeometryError, grid_of
 from .encoder import (ENCODER_PREFIXES, FIRST_LAYER_KEY, TransferError, describe_encoder, format_encoder, group_keys,
                       input_channel_order, mismatch_hints)

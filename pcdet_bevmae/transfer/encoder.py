@@ -1,7 +1,7 @@
 """What an encoder state dict holds, and why a checkpoint's encoder does not fit a detector's."""
 from collections import Counter
 
-from ..engine.checkpoint import shape_of, top_module
+from ..engine.weights import shape_of, top_module
 
 ENCODER_PREFIXES = ("vfe", "backbone_3d")
 FIRST_LAYER_KEY = "backbone_3d.conv_input.0.weight"

@@ -3,7 +3,8 @@ from collections import OrderedDict
 
 import torch
 
-from ..engine.checkpoint import load_checkpoint, save_checkpoint, top_module
+from ..engine.checkpoint import load_checkpoint, save_checkpoint
+from ..engine.weights import top_module
 from ..version import __version__
 from .encoder import (FIRST_LAYER_KEY, XYZ, TransferError, describe_encoder, format_encoder, group_keys,
                       input_channel_order, kernel_layout)

@@ -2,7 +2,8 @@
 import logging
 import os
 
-from ..engine.checkpoint import load_checkpoint, load_planned, plan_transfer, spconv_weight_keys, unwrap_model
+from ..engine.checkpoint import load_checkpoint
+from ..engine.weights import load_planned, plan_transfer, spconv_weight_keys, unwrap_model
 from .encoder import ENCODER_PREFIXES, PretrainedLoadError, encoder_prefixes_of, mismatch_hints
 
 _LOG = logging.getLogger(__name__)
