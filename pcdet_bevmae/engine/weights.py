@@ -125,7 +125,7 @@ def apply_plan(model, plan, source, everything=False, strict=False):
     torch always refuses a misshapen one), as a resume wants. Returns torch's (missing_keys, unexpected_keys)."""
     model = unwrap_model(model)
     if not everything:
-        values = {e.key: plan.converted.get(e.key, source.get(e.key)) for e in plan.entries if e.updated}
+        values = {e.key: plan.converted.get(e.key, source[e.key]) for e in plan.entries if e.updated}
         return model.load_state_dict(values, strict=False)
     values = source
     if plan.converted:
