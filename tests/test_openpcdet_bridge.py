@@ -38,11 +38,11 @@ from pcdet.models.backbones_2d import map_to_bev  # noqa: E402
 from pcdet.models.backbones_3d import vfe  # noqa: E402
 from pcdet.models.detectors.detector3d_template import Detector3DTemplate  # noqa: E402
 
+from pcdet_bevmae.compat.openpcdet import check_transfer  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo.scene import write_folder, write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS, bev_mae_masking  # noqa: E402
-from pcdet_bevmae.compat.openpcdet import check_transfer  # noqa: E402
 from pcdet_bevmae.transfer import PretrainedLoadError, load_encoder_weights  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
