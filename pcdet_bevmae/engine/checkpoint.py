@@ -1,7 +1,8 @@
 """Saving, finding and loading checkpoints.
 
 A checkpoint holds only tensors and plain Python values, so `torch.load(path, weights_only=True)`
-reads it without running any pickled code.
+reads it without running any pickled code. Weights load into a model through `weights.plan_transfer` /
+`weights.apply_plan`, the one matching of names, shapes and spconv 1.x layouts.
 """
 import logging
 import os
@@ -9,29 +10,21 @@ import re
 import uuid
 from collections import OrderedDict
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from torch import nn
 
 from ..version import __version__
+from .weights import apply_plan, load_planned, plan_transfer, spconv_weight_keys, unwrap_model
 
 _LOG = logging.getLogger(__name__)
 _EPOCH_FILE = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
-LATEST_NAME = "latest_model.pth"
 
 
 class CheckpointError(RuntimeError):
     def __init__(self, filename, message):
         super().__init__(f"checkpoint {filename}: {message}")
         self.filename = filename
-
-
-def _unwrap(model):
-    if isinstance(model, (nn.parallel.DistributedDataParallel, nn.DataParallel)):
-        return model.module
-    return model
 
 
 def _plain(obj, where):
@@ -62,7 +55,7 @@ def checkpoint_state(model, optimizer=None, epoch=None, it=None):
     return {
         "epoch": None if epoch is None else int(epoch),
         "it": None if it is None else int(it),
-        "model_state": _plain(_unwrap(model).state_dict(), "model_state"),
+        "model_state": _plain(unwrap_model(model).state_dict(), "model_state"),
         "optimizer_state": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"),
         "version": "pcdet_bevmae+" + __version__,
     }
@@ -192,42 +185,23 @@ def load_checkpoint(filename, map_location="cpu"):
     return state
 
 
-def _progress(state):
-    return tuple(v if isinstance(v, int) else -1 for v in (state.get("it"), state.get("epoch")))
-
-
 def find_resume_checkpoint(ckpt_dir, logger=None):
-    """(path, state) of the most advanced checkpoint in `ckpt_dir` that loads, else (None, None).
-
-    The newest readable checkpoint_epoch_<N>.pth competes with latest_model.pth by the `it` (then
-    `epoch`) they store; unreadable files are skipped with a warning.
-    """
+    """(path, state) of the newest checkpoint_epoch_<N>.pth in `ckpt_dir` that loads (highest N, then latest
+    mtime), else (None, None); unreadable files are skipped with a warning."""
     logger = logger or _LOG
-
-    def try_load(path):
+    for path in checkpoint_files(ckpt_dir):
         try:
-            return load_checkpoint(path)
+            return path, load_checkpoint(path)
         except (CheckpointError, OSError) as e:
             logger.warning("Skipping checkpoint that does not load: %s", e)
-            return None
-
-    best_path, best = None, None
-    for path in checkpoint_files(ckpt_dir):
-        best = try_load(path)
-        if best is not None:
-            best_path = path
-            break
-    latest_path = os.path.join(ckpt_dir, LATEST_NAME)
-    if os.path.isfile(latest_path):
-        latest = try_load(latest_path)
-        if latest is not None and (best is None or _progress(latest) > _progress(best)):
-            best_path, best = latest_path, latest
-    return best_path, best
+    return None, None
 
 
 def load_model_state(model, state_dict, strict=True, logger=None):
     """Load a full state dict for resuming; returns torch's (missing_keys, unexpected_keys)."""
-    result = _unwrap(model).load_state_dict(state_dict, strict=strict)
+    model = unwrap_model(model)
+    plan = plan_transfer(model.state_dict(), state_dict, spconv_weight_keys(model))
+    result = apply_plan(model, plan, state_dict, everything=True, strict=strict)
     logger = logger or _LOG
     for key in result.missing_keys:
         logger.warning("Missing from checkpoint: %s", key)
@@ -236,69 +210,18 @@ def load_model_state(model, state_dict, strict=True, logger=None):
     return result
 
 
-@dataclass
-class LoadReport:
-    loaded: list = field(default_factory=list)
-    missing: list = field(default_factory=list)
-    mismatched: list = field(default_factory=list)  # (key, expected_shape, found_shape)
-    unexpected: list = field(default_factory=list)
-    per_prefix: dict = field(default_factory=dict)  # prefix -> (loaded, total)
-
-
-def _shape(value):
-    return tuple(value.shape) if hasattr(value, "shape") else None
-
-
-def _prefix(key):
-    return key.split(".", 1)[0]
-
-
 def load_pretrained(model, filename, logger=None, strict=False, report_prefixes=None):
-    """Copy the tensors of `filename` whose name and shape match into `model`.
+    """Copy the tensors of `filename` whose name and shape match into `model` (spconv 1.x weights converted).
 
     Per top-level module prefix (all of the model's unless `report_prefixes` is given) logs
     loaded/total; with strict=True raises ValueError, before changing the model, when a key under
     those prefixes would not be updated.
     """
-    logger = logger or _LOG
-    model = _unwrap(model)
+    model = unwrap_model(model)
     raw = _read(filename, "cpu")
     source = raw["model_state"] if isinstance(raw, dict) and "model_state" in raw else raw
     if not isinstance(source, dict):
         raise CheckpointError(os.fspath(filename), "holds neither 'model_state' nor a state dict")
-
-    target = model.state_dict()
-    report = LoadReport(unexpected=[k for k in source if k not in target])
-    for key, value in target.items():
-        if key not in source:
-            report.missing.append(key)
-        elif _shape(source[key]) != _shape(value):
-            report.mismatched.append((key, _shape(value), _shape(source[key])))
-        else:
-            report.loaded.append(key)
-
-    prefixes = report_prefixes if report_prefixes is not None else list(dict.fromkeys(map(_prefix, target)))
-    loaded = set(report.loaded)
-    for prefix in prefixes:
-        keys = [k for k in target if _prefix(k) == prefix]
-        report.per_prefix[prefix] = (sum(k in loaded for k in keys), len(keys))
-        (logger.info if keys else logger.warning)("%s: %d/%d", prefix, *report.per_prefix[prefix])
-
-    found = {k: "absent" for k in report.missing}
-    found.update({k: found_shape for k, _, found_shape in report.mismatched})
-    not_updated = [k for k in target if k in found and _prefix(k) in prefixes]
-    for key in target:
-        if key in found:
-            logger.info("Not updated weight %s: expected shape %s, found %s",
-                        key, _shape(target[key]), found[key])
-    if report.unexpected:
-        logger.info("Ignored %d checkpoint keys not in the model: %s",
-                    len(report.unexpected), ", ".join(report.unexpected))
-    if strict and not_updated:
-        lines = [f"  {k}: expected shape {_shape(target[k])}, found {found[k]}" for k in not_updated]
-        header = f"{len(not_updated)} weights not updated from {os.fspath(filename)}:"
-        raise ValueError("\n".join([header] + lines))
-
-    model.load_state_dict({k: source[k] for k in report.loaded}, strict=False)
-    logger.info("==> Done (loaded %d/%d)", len(report.loaded), len(target))
-    return report
+    plan = plan_transfer(model.state_dict(), source, spconv_weight_keys(model))
+    return load_planned(model, plan, source, filename, logger=logger, strict=strict,
+                        report_prefixes=report_prefixes)
