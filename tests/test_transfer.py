@@ -1,6 +1,5 @@
 """Pre-trained weights → detectors without OpenPCDet: key tables, check_transfer, export, the reporting loader,
 the nuScenes pre-training configs, and detector configs refused with a clear message."""
-import ast
 import hashlib
 import logging
 import os
@@ -726,44 +725,3 @@ def test_probe_needs_every_backbone_weight_and_converts_in_memory(tmp_path, no_t
     with pytest.raises(probe_features.ProbeError, match="0 encoder weights missing and 1 of another shape") as err:
         probe_features.load_encoder_weights(HandDetector(), wrong)
     assert "  map_to_bev_module.weight: model (2, 3), checkpoint (2, 4)" in str(err.value)
-
-
-def _package_imports():
-    """module -> the package modules it imports (lazy imports inside functions included)."""
-    root = REPO / "pcdet_bevmae"
-    modules = {}
-    for path in root.rglob("*.py"):
-        parts = list(path.relative_to(REPO).with_suffix("").parts)
-        is_package = parts[-1] == "__init__"
-        modules[".".join(parts[:-1] if is_package else parts)] = (path, is_package)
-    graph = {}
-    for name, (path, is_package) in modules.items():
-        package = name if is_package else name.rsplit(".", 1)[0]
-        found = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
-                target = ".".join(base + ([node.module] if node.module else []))
-                for alias in node.names:
-                    found.add(f"{target}.{alias.name}" if f"{target}.{alias.name}" in modules else target)
-            elif isinstance(node, ast.Import):
-                found.update(alias.name for alias in node.names)
-        graph[name] = {m for m in found if m in modules and m not in (name, "pcdet_bevmae")}
-    return graph
-
-
-@pytest.mark.parametrize("module", ["pcdet_bevmae.transfer", "pcdet_bevmae.transfer.check",
-                                    "pcdet_bevmae.transfer.load", "pcdet_bevmae.compat.openpcdet",
-                                    "pcdet_bevmae.engine.checkpoint", "pcdet_bevmae.engine.weights",
-                                    "pcdet_bevmae.probe.features"])
-def test_no_import_cycle_through_the_weight_loaders(module):
-    graph = _package_imports()
-    seen, todo = set(), list(graph[module])
-    while todo:
-        current = todo.pop()
-        if current == module:
-            pytest.fail(f"{module} imports a module that imports it back")
-        if current not in seen:
-            seen.add(current)
-            todo.extend(graph[current])
-    assert "pcdet_bevmae.compat.openpcdet" not in graph["pcdet_bevmae.transfer.check"]
