@@ -42,7 +42,7 @@ What the harness does to run the official code (in its child process only; nothi
   when not importable and only for imports made by files under DIR; the child lists what it stubbed. None of
   them is used by the pre-training step (the RANSAC ground removal belongs to the `_dbscan` variant, not run).
 - `import pcdet_bevmae` first, which applies this project's spconv CPU patch (CPU backward without a CUDA
-  driver, the strided-conv index race, contiguous gradients); spconv is imported by the fork as
+  driver, the scatter-add race, contiguous gradients); spconv is imported by the fork as
   `spconv.pytorch`, so the fork's encoder runs on spconv 2.x unchanged. Any other `pcdet` on the path is
   dropped so that DIR's is the one imported.
 - On CPU only: `BEV_MAE_res.unshuffle` (PixelUnshuffle(8) on the 5-D dense mask and count grids) is replaced

@@ -9,7 +9,7 @@ In one process, after warm-up, in pairs on the same batch (the order alternating
 - encoder: the same encoder's forward + backward on the same voxels (MeanVFE features, nothing masked).
 Median, min and max of the wall time of each; then, in separate calls, the median peak memory of each: on CUDA
 the growth of max allocated; on CPU its twin, the peak of the tensors the call creates (exact, repeatable), and
-the process's RSS growth (which also holds what the heap allocator keeps, and scatters from run to run).
+the process's RSS growth (which also holds what the heap allocator keeps, and varies from run to run).
 DIR holds `.npy` / `.bin` frames (x, y, z, intensity, elongation); without it, Waymo-sized frames are generated.
 The last line is `overhead_ratio=X paired_ratio=P peak_mem_ratio=Y [rss_ratio=R] step_s=A encoder_s=B`: X, Y and
 R ratios of the medians (Y of tensor / allocated memory, R of RSS growth, CPU only), P the median of the pairs'

@@ -24,7 +24,7 @@ MODEL (NAME: BEVMAE):
     VFE.NAME: PointTokenVFE       MeanVFE features; masked voxels get the learnable token
     VFE.POINT_TOKEN: True         False drops masked voxels from the encoder input instead
     VFE.TOKEN_DIM                 optional; if given it must equal the number of point features
-    BACKBONE_3D.NAME              VoxelResBackBone8x | VoxelBackBone8x (stock, untouched); USE_BIAS as OpenPCDet
+    BACKBONE_3D.NAME              VoxelResBackBone8x | VoxelBackBone8x (stock, untouched); USE_BIAS as in OpenPCDet
     MAP_TO_BEV.NAME: HeightCompression, NUM_BEV_FEATURES: 256
     DECODER.NAME: BEVMAEDecoder
     DECODER.TYPE: conv3x3         conv3x3 (3x3 conv + BN + ReLU) | resblock (two 3x3 convs + BN, residual) |
@@ -50,7 +50,7 @@ OPTIMIZATION (besides OpenPCDet's keys):
                                   Needs matplotlib (the viz extra); without it training goes on, with one warning
                                   (`--set` takes these four in any config, although none writes them)
 
-The voxel-masking baseline (MODEL.NAME: VoxelMAE, method.md §5) replaces the masking step by
+The voxel-masking baseline (MODEL.NAME: VoxelMAE, the paper's masking-strategy table) replaces the masking step by
     NAME: voxel_mae_masking
     MASK_RATIO: 0.7               fraction of each sample's non-empty fine voxels that is masked (removed), in (0, 1)
     COORD_TARGET: normalized      normalized (offsets to the voxel centre / voxel size) | absolute (metres)

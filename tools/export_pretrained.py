@@ -37,7 +37,7 @@ def parse_args(argv=None):
     parser.add_argument("--keep_features", default=None,
                         help="comma-separated point features the detector feeds, e.g. x,y,z or x,y,z,intensity")
     parser.add_argument("--zero_new_features", action="store_true",
-                        help="give --keep_features the checkpoint lacks zero-initialised first-layer weights")
+                        help="give the --keep_features that the checkpoint lacks zero-initialised first-layer weights")
     parser.add_argument("--feature_list", default=None,
                         help="comma-separated names of the checkpoint's input features (its used_feature_list)")
     parser.add_argument("--pretrain_cfg", default=None, help="the pre-training config (for its used_feature_list)")

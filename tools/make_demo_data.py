@@ -28,7 +28,7 @@ def parse_args(argv=None):
     parser.add_argument("--format", choices=("waymo", "bin", "npy"), default="waymo")
     parser.add_argument("--no_annos", action="store_true", help="waymo format: leave out 'annos'")
     parser.add_argument("--num_features", type=int, default=5,
-                        help="bin/npy format: columns kept of x, y, z, intensity, elongation, NLZ_flag")
+                        help="bin/npy format: number of leading columns kept of x, y, z, intensity, elongation, NLZ_flag")
     parser.add_argument("--force", action="store_true", help="regenerate even if up to date")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser.parse_args(argv)

@@ -1,6 +1,6 @@
 """Make spconv 2.x correct and trainable on CPU tensors.
 
-Three problems of spconv's CPU build, each patched here, once, on import of the package:
+Four problems of spconv's CPU build, each patched here, once, on import of the package:
 
 1. Backward ops ask torch for the current CUDA stream, which raises when no driver is present. The CPU kernels
    ignore the stream handle, so without CUDA they are handed 0.

@@ -1,6 +1,6 @@
 """The BEV decoder and the per-cell prediction heads.
 
-`MODEL.DECODER.TYPE` picks the block run on the BEV map (method.md §3, the paper's decoder table):
+`MODEL.DECODER.TYPE` picks the block run on the BEV map (the paper's decoder table):
 
 - `conv3x3` (default): one 3x3 conv (no bias) + BatchNorm + ReLU. With `SPARSE` the same conv and the same
   BatchNorm are computed only on the cells where the conv's output can be non-zero (`support_conv3x3`), from
@@ -176,8 +176,7 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions follow
     from the values on S and the count of zeros elsewhere (models/support_batchnorm.py, which also gives the
     analytic backward), and the running statistics are updated as BatchNorm2d does (unbiased variance, same
-    momentum). Dense and
-    support evaluation give the same outputs at every cell (a requested cell outside S has conv value 0, as in
+    momentum). Dense and support evaluation give the same outputs at every cell (a requested cell outside S has conv value 0, as in
     the dense map), the same statistics, and the same gradients for the parameters and for the map at every
     occupied cell (the 3x3 neighbourhood of an occupied cell lies in S). The map's gradient at empty cells is
     left 0 (the dense conv gives them one, which the encoder's sparse-to-dense step discards).

@@ -1,4 +1,4 @@
-"""The voxel-masking baseline of the paper's masking-strategy table (method.md §5): `MODEL.NAME: VoxelMAE`.
+"""The voxel-masking baseline of the paper's masking-strategy table: `MODEL.NAME: VoxelMAE`.
 
 Masked voxels leave the input (the `voxel_mae_masking` step), the stock VFE and encoder run on the visible
 voxels, and a sparse decoder goes back to input resolution to predict the points of each masked voxel, scored
@@ -16,11 +16,11 @@ Each inverse conv uses the indice pairs of the encoder's own strided conv of tha
 that conv's input sites; each fusion concatenates the encoder's features there and applies a 3x3x3 SubM conv
 that reuses the encoder's submanifold pairs of those sites.
 
-The masked voxels are no encoder site, so no encoder key reaches them. Two steps give them features:
+The masked voxels are not encoder sites, so no encoder key reaches them. Two steps give them features:
 1. Onto the masked sites: a strided conv with the geometry of the encoder's `spconv2` (kernel 3, stride 2,
    padding 1) is run on the masked sites alone, only to build their pairs to stride-2 sites M2 (its values are
-   discarded; its weight is a fixed non-persistent buffer). D2 is copied onto M2 (zero where an M2 site is no
-   x_conv2 site) and the inverse of that conv maps M2 back onto the masked voxels. A masked voxel so sees D2 at
+   discarded; its weight is a fixed non-persistent buffer). D2 is copied onto M2 (zero where an M2 site is not an
+   x_conv2 site) and the inverse of that conv maps M2 back onto the masked voxels. A masked voxel thus sees D2 at
    every stride-2 site whose 3x3x3 window holds it, i.e. the visible voxels within about 3 fine voxels through
    features that carry the encoder's whole receptive field. (The output of an inverse conv at a fine site
    depends only on the coarse sites covering it, so running it on the masked sites alone gives the same rows

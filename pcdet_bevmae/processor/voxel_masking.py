@@ -1,4 +1,4 @@
-"""Random voxel masking: the `voxel_mae_masking` DataProcessor step of the ablation baseline (method.md §5).
+"""Random voxel masking: the `voxel_mae_masking` DataProcessor step of the voxel-masking baseline.
 
 Per sample, `MASK_RATIO` of the non-empty fine voxels are drawn uniformly (the count rule of BEV masking:
 round half up, at least one voxel kept visible and one masked once there are two). Masked voxels leave the
@@ -8,8 +8,7 @@ The step writes:
 | key | dtype, shape | content |
 |---|---|---|
 | voxel_mask_coords | int32 [M, 3] | (z, y, x) of the masked voxels, in their original voxel order |
-| voxel_mask_points | float32 [N, 3] | every point of a masked voxel (all, not the per-voxel cap): offset to |
-| | | the voxel centre / voxel size (`normalized`, in [-0.5, 0.5]) or in metres (`absolute`) |
+| voxel_mask_points | float32 [N, 3] | every point of a masked voxel (all, not the per-voxel cap): offset to the voxel centre / voxel size (`normalized`, in [-0.5, 0.5]) or in metres (`absolute`) |
 | voxel_mask_point_voxel | int32 [N] | row of `voxel_mask_coords` each target point belongs to |
 
 A point belongs to the voxel floor((p - min) / v) in float32, as the voxelizer assigns it; points of voxels the

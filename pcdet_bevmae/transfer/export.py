@@ -41,7 +41,7 @@ def _check_keep(keep, channels, zero_new_features):
     if absent and not zero_new_features:
         raise TransferError(f"--keep_features: {absent} not among the pre-training features {channels}; to feed "
                             "them to the detector with zero-initialised weights (the first layer then computes "
-                            "what it was pre-trained to, and fine-tuning trains the new channels), add "
+                            "what it was pre-trained to compute, and fine-tuning trains the new channels), add "
                             "--zero_new_features")
     return absent
 

@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Masking-strategy table, row 'Voxel masking' (paper: 66.63 / 64.16, 12.6 GB, 1.4x).
 # 70% of the non-empty fine voxels leave the input; a sparse inverse-conv decoder predicts the points of
-# each masked voxel (offsets / voxel size), scored with the same Chamfer distance (method.md 5).
+# each masked voxel (offsets / voxel size), scored with the same Chamfer distance.
 # MAP_TO_BEV stays from the base config but is not used.
 _BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
 
