@@ -14,6 +14,9 @@ from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file
 from pcdet_bevmae.datasets import build_dataloader, build_dataset
 from pcdet_bevmae.engine.trainer import load_data_to_device
 from pcdet_bevmae.models import build_network
+from pcdet_bevmae.processor.sample_rng import (STREAM_AUGMENT, STREAM_MASK, STREAM_REPLACE, STREAM_SHUFFLE,
+                                               STREAM_SOURCE_SWEEPS, STREAM_SOURCES, STREAM_SWEEPS, SampleContext,
+                                               make_rng_key)
 from pcdet_bevmae.schema import validate_config
 
 REPO = Path(__file__).resolve().parents[1]
@@ -215,3 +218,23 @@ def test_config_errors_name_the_fix(tmp_path):
     bad.DATA_CONFIG.SOURCES[0].WEIGHT = -1
     with pytest.raises(ConfigError, match="WEIGHT"):
         build_dataset(bad.DATA_CONFIG, cfg.CLASS_NAMES)
+
+
+def test_each_source_reads_with_the_samples_own_context(tmp_path, monkeypatch):
+    write_sources(tmp_path, np.random.default_rng(4))
+    cfg = combined_cfg(tmp_path)
+    ds = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
+    ds.seed = 7
+    source, seen = ds.sources[1], []
+    read = source.get_sample
+    monkeypatch.setattr(source, "get_sample", lambda frame, context: seen.append(context) or read(frame, context))
+    ds[(3, 5)]  # sample 5 of the epoch is one of the nuScenes slots (4 to 7)
+    assert seen == [SampleContext(7, 3, 5, source=True)]
+    # the draws runs have always made: a source's sweeps from (seed, epoch, combined index, 103), a reader's own
+    # from 101, a replacement from (..., 3, attempt)
+    assert seen[0].rng(STREAM_SWEEPS).random() == np.random.default_rng([7, 3, 5, 103]).random()
+    assert SampleContext(7, 3, 5).rng(STREAM_SWEEPS).random() == np.random.default_rng([7, 3, 5, 101]).random()
+    assert SampleContext(7, 3, 5).rng(STREAM_REPLACE, 2).random() == np.random.default_rng([7, 3, 5, 3, 2]).random()
+    assert SampleContext(7, 3, 5).key == make_rng_key(7, 3, 5)
+    assert (STREAM_AUGMENT, STREAM_SHUFFLE, STREAM_MASK, STREAM_REPLACE) == (0, 1, 2, 3)
+    assert (STREAM_SWEEPS, STREAM_SOURCES, STREAM_SOURCE_SWEEPS) == (101, 102, 103)

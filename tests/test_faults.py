@@ -137,7 +137,7 @@ def test_a_loader_that_fails_stops_training_with_one_line(workers, tmp_path):
 class FailingReader(ListDataset):
     """Hand-made scans whose reader fails at sample 1 with an error that is not a bad scan."""
 
-    def get_sample(self, index):
+    def get_sample(self, index, context=None):
         if index == 1:
             raise OSError("reader lost its connection at sample 1")
-        return super().get_sample(index)
+        return super().get_sample(index, context)

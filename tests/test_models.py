@@ -158,7 +158,7 @@ class ListDataset(PretrainDataset):
     def __len__(self):
         return len(self.scans)
 
-    def get_sample(self, index):
+    def get_sample(self, index, context=None):
         return {"points": self.scans[index].copy(), "frame_id": str(index)}
 
 

@@ -23,7 +23,8 @@ from easydict import EasyDict
 
 from pcdet_bevmae.config import cfg_from_list, cfg_from_yaml_file
 from pcdet_bevmae.datasets import build_dataset
-from pcdet_bevmae.datasets.nuscenes import STREAM_SWEEPS, choose_sweeps, remove_ego_points
+from pcdet_bevmae.datasets.nuscenes import choose_sweeps, remove_ego_points
+from pcdet_bevmae.processor.sample_rng import STREAM_SWEEPS, SampleContext
 
 REPO = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-mini"
@@ -175,8 +176,8 @@ def test_max_sweeps_takes_a_seeded_random_subset(tmp_path):
     ds.seed = 7
     draws = []
     for epoch in range(12):
-        ds._epoch = epoch
-        a, b = ds.get_sample(1)["points"], ds.get_sample(1)["points"]
+        context = SampleContext(ds.seed, epoch, 1)
+        a, b = ds.get_sample(1, context)["points"], ds.get_sample(1, context)["points"]
         np.testing.assert_array_equal(a, b)  # same (seed, epoch, index): same sweeps
         draws.append(tuple(sorted(np.unique(a[:, 4]).round(3))))
     assert len(set(draws)) > 1  # another epoch, another subset

@@ -27,19 +27,15 @@ Evaluation mode reads every frame of every source once. Source `_BASE_CONFIG_` p
 project root, then the working directory and its parents.
 """
 import copy
-from pathlib import Path
 
 import numpy as np
 from easydict import EasyDict
 
-from ..config import ConfigError, merge_new_config
+from ..config import ConfigError, merge_new_config, project_root
 from ..schema import apply_columns
-from ..processor.sample_rng import RNG_KEY, make_rng_key, sample_rng
+from ..processor.sample_rng import STREAM_SOURCES
 from .dataset import PretrainDataset
 
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-STREAM_SOURCES = 102  # per-epoch permutations of the sources' frames
-STREAM_SOURCE_SWEEPS = 103  # a source's own per-sample draws (nuScenes sweep subsets)
 SOURCE_KEY = "_combined_source"
 SOURCE_ONLY_KEYS = ("WEIGHT", "SHIFT_COOR", "NAME")
 
@@ -68,7 +64,6 @@ class CombinedDataset(PretrainDataset):
             raise ConfigError("DATA_CONFIG.SOURCES of a CombinedDataset: list at least one source dataset config")
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
         self.data_augmentor = None
-        self._epoch = 0
         self._perm_cache = {}
 
         self.sources, self.names, self.weights, self.shifts = [], [], [], []
@@ -85,7 +80,7 @@ class CombinedDataset(PretrainDataset):
             for key in SOURCE_ONLY_KEYS:
                 cfg.pop(key, None)
             source = registry[cfg.DATASET](dataset_cfg=cfg, class_names=class_names, training=training,
-                                           root_path=resolve_data_path(cfg.DATA_PATH, PROJECT_ROOT), logger=logger)
+                                           root_path=resolve_data_path(cfg.DATA_PATH, project_root()), logger=logger)
             self.sources.append(source)
             self.names.append(name)
             self.weights.append(float(weight))
@@ -104,7 +99,7 @@ class CombinedDataset(PretrainDataset):
     @staticmethod
     def _source_cfg(entry, top, index):
         entry = EasyDict(copy.deepcopy(dict(entry)))
-        cfg = merge_new_config(EasyDict(), entry, source_file=PROJECT_ROOT / "cfgs" / "combined" / "_source.yaml")
+        cfg = merge_new_config(EasyDict(), entry, source_file=project_root() / "cfgs" / "combined" / "_source.yaml")
         if "DATASET" not in cfg or "DATA_PATH" not in cfg:
             raise ConfigError(f"DATA_CONFIG.SOURCES[{index}]: a dataset config with DATASET and DATA_PATH (or a "
                               "_BASE_CONFIG_ naming one)")
@@ -129,31 +124,23 @@ class CombinedDataset(PretrainDataset):
     def __len__(self):
         return int(self.slots.sum())
 
-    def __getitem__(self, key):
-        self._epoch = key[0] if isinstance(key, tuple) else 0
-        return super().__getitem__(key)
-
-    def locate(self, index):
-        """(source, frame index within the source) of a sample index in the current epoch."""
+    def locate(self, index, epoch=0):
+        """(source, frame index within the source) of a sample index in the given epoch."""
         k = int(np.searchsorted(self.offsets, index, side="right") - 1)
         j = int(index - self.offsets[k])
         n = len(self.sources[k])
         if not self.training:
             return k, j
         cached = self._perm_cache.get(k)
-        if cached is None or cached[0] != self._epoch:
-            rng = np.random.default_rng([self.seed, self._epoch, STREAM_SOURCES, k])
-            cached = self._perm_cache[k] = (self._epoch, rng.permutation(n))
+        if cached is None or cached[0] != epoch:
+            rng = np.random.default_rng([self.seed, epoch, STREAM_SOURCES, k])
+            cached = self._perm_cache[k] = (epoch, rng.permutation(n))
         return k, int(cached[1][j % n])
 
-    def get_sample(self, index):
-        k, frame = self.locate(index)
-        source = self.sources[k]
-        if getattr(source, "takes_sample_rng", False):
-            rng = sample_rng({RNG_KEY: make_rng_key(self.seed, self._epoch, index)}, STREAM_SOURCE_SWEEPS)
-            sample = source.get_sample(frame, rng=rng)
-        else:
-            sample = source.get_sample(frame)
+    def get_sample(self, index, context=None):
+        context = self.sample_context(index) if context is None else context
+        k, frame = self.locate(index, context.epoch)
+        sample = self.sources[k].get_sample(frame, context.for_source())
         sample[SOURCE_KEY] = k
         sample["metadata"] = dict(sample.get("metadata") or {}, source=self.names[k])
         return sample

@@ -6,7 +6,7 @@ import numpy as np
 import torch.utils.data as torch_data
 
 from ..processor import DataProcessor
-from ..processor.sample_rng import RNG_KEY, STREAM_REPLACE, make_rng_key
+from ..processor.sample_rng import RNG_KEY, STREAM_REPLACE, SampleContext
 from .augmentor import LabelFreeAugmentor
 from .point_feature_encoder import PointFeatureEncoder
 
@@ -22,11 +22,14 @@ class BadSampleError(Exception):
 
 
 class PretrainDataset(torch_data.Dataset):
-    """Subclasses implement `__len__` and `get_sample(index) -> {'points', 'frame_id', ...}`.
+    """Subclasses implement `__len__` and `get_sample(index, context=None) -> {'points', 'frame_id', ...}`.
 
-    Indices are plain ints or `(epoch, index)` pairs from `EpochDistributedSampler`; the pair seeds the
-    sample's random streams (augmentation, shuffle, mask), so a run's masks do not depend on the number of
-    workers or ranks. A bad scan is replaced by another one and reported in the batch as `bad_samples`.
+    Indices are plain ints or `(epoch, index)` pairs from `EpochDistributedSampler`. `__getitem__` hands
+    `get_sample` the sample's `SampleContext` (seed, epoch, index): a reader draws its own randomness from
+    `context.rng(stream)`, and the pipeline's streams (augmentation, shuffle, mask) are seeded by the same key, so
+    a run's masks do not depend on the number of workers or ranks. Without a context (a direct call) a reader
+    uses `self.sample_context(index)`, epoch 0. A bad scan is replaced by another one and reported in the batch
+    as `bad_samples`.
     """
 
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
@@ -38,7 +41,7 @@ class PretrainDataset(torch_data.Dataset):
         self.mode = "train" if training else "test"
         self.seed = int(dataset_cfg.get("SEED", 0))
         self.point_cloud_range = np.array(dataset_cfg.POINT_CLOUD_RANGE, dtype=np.float32)
-        self.point_feature_encoder = PointFeatureEncoder(dataset_cfg.POINT_FEATURE_ENCODING, self.point_cloud_range)
+        self.point_feature_encoder = PointFeatureEncoder(dataset_cfg.POINT_FEATURE_ENCODING)
         self.data_augmentor = LabelFreeAugmentor(dataset_cfg.get("DATA_AUGMENTOR")) if training else None
         self.data_processor = DataProcessor(dataset_cfg.DATA_PROCESSOR, point_cloud_range=self.point_cloud_range,
                                             training=training,
@@ -47,22 +50,25 @@ class PretrainDataset(torch_data.Dataset):
         self.voxel_size = self.data_processor.voxel_size
         self.depth_downsample_factor = None
 
-    def get_sample(self, index):
+    def get_sample(self, index, context=None):
         raise NotImplementedError
+
+    def sample_context(self, index, epoch=0):
+        return SampleContext(self.seed, epoch, index)
 
     def __getitem__(self, key):
         epoch, index = key if isinstance(key, tuple) else (0, key)
         bad = []
         for attempt in range(MAX_REPLACEMENTS + 1):
             try:
-                data_dict = self.get_sample(index)
-                data_dict[RNG_KEY] = make_rng_key(self.seed, epoch, index)
+                context = self.sample_context(index, epoch)
+                data_dict = self.get_sample(index, context)
+                data_dict[RNG_KEY] = context.key
                 data_dict = self.prepare_data(data_dict)
                 break
             except BadSampleError as err:
                 bad.append(str(err))
-                rng = np.random.default_rng([self.seed, epoch, index, STREAM_REPLACE, attempt])
-                index = int(rng.integers(len(self)))
+                index = int(context.rng(STREAM_REPLACE, attempt).integers(len(self)))
         else:
             raise RuntimeError(f"{len(bad)} bad samples in a row, the last: {bad[-1]}; check the dataset")
         data_dict["bad_samples"] = bad

@@ -62,6 +62,6 @@ class FolderDataset(PretrainDataset):
     def __len__(self):
         return len(self.files)
 
-    def get_sample(self, index):
+    def get_sample(self, index, context=None):
         path = self.files[index]
         return {"points": load_scan(path, self.num_columns), "frame_id": str(path.relative_to(self.root_path))}

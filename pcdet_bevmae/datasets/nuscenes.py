@@ -20,12 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
-from ..processor.sample_rng import RNG_KEY, make_rng_key, sample_rng
+from ..processor.sample_rng import STREAM_SWEEPS
 from .dataset import PretrainDataset
 from .io import load_scan
 
-# Random stream of the sweep subset (the streams in processor/sample_rng.py are 0-3).
-STREAM_SWEEPS = 101
 EGO_RADIUS = 1.0
 NUM_BIN_COLUMNS = 5  # x, y, z, intensity, ring
 MERGED_COLUMNS = ("x", "y", "z", "intensity", "timestamp")
@@ -54,9 +52,6 @@ def choose_sweeps(num_sweeps, max_sweeps, rng):
 
 
 class NuScenesDataset(PretrainDataset):
-    # get_sample accepts the sample's random generator (CombinedDataset passes its own).
-    takes_sample_rng = True
-
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
         self.version = dataset_cfg.get("VERSION", "v1.0-trainval")
@@ -87,7 +82,6 @@ class NuScenesDataset(PretrainDataset):
         # (so its points are there 10 times), the next ones repeat their earliest sweep. True merges each file once.
         self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", False))
         self.missing_sweeps = 0
-        self._epoch = 0
         available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
         if logger is not None:
             logger.info(f"nuScenes {self.version} {self.mode}: {len(self.infos)} frames (every {interval}th), "
@@ -131,30 +125,23 @@ class NuScenesDataset(PretrainDataset):
     def __len__(self):
         return len(self.infos)
 
-    def __getitem__(self, key):
-        self._epoch = key[0] if isinstance(key, tuple) else 0
-        return super().__getitem__(key)
-
-    def sweep_rng(self, index):
-        """The sample's own random stream for the sweep subset: (seed, epoch, index, STREAM_SWEEPS)."""
-        return sample_rng({RNG_KEY: make_rng_key(self.seed, self._epoch, index)}, STREAM_SWEEPS)
-
     def _note_missing(self, path):
         self.missing_sweeps += 1
         count = self.missing_sweeps
         if self.logger is not None and str(count).rstrip("0") == "1":  # 1, 10, 100, ...
             self.logger.warning(f"{count} sweep file(s) missing so far in this process and skipped, e.g. {path}")
 
-    def get_lidar_with_sweeps(self, index, rng=None):
-        """[N, 5] float32: x, y, z, intensity, time lag (s) of the key frame and the chosen sweeps."""
+    def get_lidar_with_sweeps(self, index, context=None):
+        """[N, 5] float32: x, y, z, intensity, time lag (s) of the key frame and the sweeps chosen by the
+        context's STREAM_SWEEPS."""
         info = self.infos[index]
         points = load_scan(self.data_root / info["lidar_path"], NUM_BIN_COLUMNS)[:, :4]
         parts, lags = [points], [np.zeros(len(points), dtype=np.float32)]
         sweeps = info.get("sweeps", [])
         merged = {info["lidar_path"]}
         if self.max_sweeps > 1 and sweeps:
-            rng = self.sweep_rng(index) if rng is None else rng
-            for k in choose_sweeps(len(sweeps), self.max_sweeps, rng):
+            context = self.sample_context(index) if context is None else context
+            for k in choose_sweeps(len(sweeps), self.max_sweeps, context.rng(STREAM_SWEEPS)):
                 sweep = sweeps[k]
                 if self.drop_repeated_sweeps:
                     if sweep["lidar_path"] in merged:
@@ -171,8 +158,8 @@ class NuScenesDataset(PretrainDataset):
                 lags.append(np.full(len(sweep_points), sweep["time_lag"], dtype=np.float32))
         return np.concatenate([np.concatenate(parts), np.concatenate(lags)[:, None]], axis=1)
 
-    def get_sample(self, index, rng=None):
+    def get_sample(self, index, context=None):
         info = self.infos[index]
-        points = self.get_lidar_with_sweeps(index, rng)
+        points = self.get_lidar_with_sweeps(index, context)
         return {"points": np.ascontiguousarray(points[:, self.columns]), "frame_id": Path(info["lidar_path"]).stem,
                 "metadata": {"token": info.get("token")}}

@@ -5,7 +5,7 @@ from ..config import ConfigError
 
 
 class PointFeatureEncoder:
-    def __init__(self, config, point_cloud_range=None):
+    def __init__(self, config):
         if config.encoding_type != "absolute_coordinates_encoding":
             raise ConfigError(f"POINT_FEATURE_ENCODING.encoding_type {config.encoding_type!r}: only "
                              "absolute_coordinates_encoding is supported")
@@ -20,7 +20,6 @@ class PointFeatureEncoder:
                               f"{self.src_feature_list}; for a folder of scans name the files' columns with "
                               "DATA_CONFIG.COLUMNS (e.g. x,y,z,intensity), which drops the used features they lack")
         self.columns = np.array([self.src_feature_list.index(f) for f in self.used_feature_list])
-        self.point_cloud_range = point_cloud_range
 
     @property
     def num_point_features(self):

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
-from ..processor.sample_rng import RNG_KEY, make_rng_key
+from ..processor.sample_rng import RNG_KEY
 from .dataset import BadSampleError
 
 FLOAT_BYTES = 4
@@ -212,8 +212,9 @@ def check_data(data_cfg, root_dir=None, training=True, class_names=()):
     reasons = []
     for index in range(min(PROBE_SAMPLES, len(dataset))):
         try:
-            sample = dataset.get_sample(index)
-            sample[RNG_KEY] = make_rng_key(dataset.seed, 0, index)
+            context = dataset.sample_context(index)
+            sample = dataset.get_sample(index, context)
+            sample[RNG_KEY] = context.key
             dataset.prepare_data(sample)
             return dataset
         except BadSampleError as err:

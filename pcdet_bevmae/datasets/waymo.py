@@ -72,7 +72,7 @@ class WaymoDataset(PretrainDataset):
             points[:, dim] = np.tanh(points[:, dim])
         return points
 
-    def get_sample(self, index):
+    def get_sample(self, index, context=None):
         info = self.infos[index]
         pc_info = info["point_cloud"]
         points = self.get_lidar(pc_info["lidar_sequence"], pc_info["sample_idx"])
