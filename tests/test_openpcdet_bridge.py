@@ -12,6 +12,7 @@ import logging
 import math
 import os
 import pickle
+import runpy
 import sys
 from pathlib import Path
 
@@ -421,3 +422,32 @@ def test_hand_off_strict_failure_and_opt_out(fake_train, target_ckpts, tmp_path)
                       tools_dir=OPC_TOOLS, script=script, out=lambda _: None)
     assert "backbone_3d: 126/142" in holder.LINES and "==> Done (loaded 127/558)" in holder.LINES
     assert "16 encoder weights keep their initial values" in holder.LINES[-1]
+
+
+@pytest.mark.parametrize("tool", ["finetune.py", "train.py"])
+def test_tools_finetune_py_hands_off_as_tools_train_py_does(tool, fake_train, target_ckpts, tmp_path, monkeypatch,
+                                                            capsys):
+    """Both entries, run as scripts, give OpenPCDet's train.py (here the reduced one) the same command line and
+    load the weights through the reporting loader; exit code 0."""
+    script, holder = fake_train
+    ckpt, _ = target_ckpts["cfgs/waymo/bevmae_pretrain.yaml"]
+    path = detector_cfg_file(tmp_path, "cfgs/waymo_models/centerpoint.yaml")
+    ran = []
+    real_run = finetune.run_openpcdet_script
+
+    def run_script(tools_dir, argv, script_name="train.py"):
+        ran.append((Path(tools_dir), script_name))
+        real_run(tools_dir, argv, script)
+
+    monkeypatch.setattr(finetune, "run_openpcdet_script", run_script)
+    monkeypatch.setattr(sys, "argv", [str(REPO / "tools" / tool), "--cfg_file", str(path), "--pretrained_model",
+                                      str(ckpt), "--epochs", "1", "--seed", "3"])
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_path(str(REPO / "tools" / tool), run_name="__main__")
+    assert stop.value.code == 0
+    assert ran == [(OPC_TOOLS, "train.py")]
+    assert holder.ARGV == ["--cfg_file", str(path.resolve()), "--pretrained_model", str(ckpt), "--epochs", "1"]
+    assert "backbone_3d: 142/142" in holder.LINES and holder.LINES[-1] == "==> Done (loaded 143/279)"
+    printed = capsys.readouterr().out
+    assert f"handing it to OpenPCDet's {OPC_TOOLS / 'train.py'}" in printed
+    assert "--seed is not passed on" in printed

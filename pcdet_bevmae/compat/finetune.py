@@ -1,4 +1,5 @@
-"""Fine-tuning: a detector config given to our tools/train.py goes to OpenPCDet's own tools/train.py.
+"""Fine-tuning: a detector config given to tools/finetune.py (or to tools/train.py) goes to OpenPCDet's own
+tools/train.py.
 
 The plugin is registered first, and the pre-trained weights (`--pretrained_model` or `MODEL.PRETRAINED_MODEL` in
 the detector config) load through `transfer.load_encoder_weights`: a `loaded/total` report per module, and a
@@ -11,10 +12,14 @@ first. Flags only our pre-training has (--output_dir, --seed, --no_progress) are
 `--local-rank` becomes `--local_rank`. During the run torch's weights-only unpickler accepts numpy scalars, which
 OpenPCDet's own checkpoints contain (torch>=2.6 otherwise refuses them in its resume and evaluation).
 """
+import argparse
 import os
 import runpy
 import sys
 from pathlib import Path
+
+from ..config import ConfigError
+from ..defaults import MASKING_STEPS
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
@@ -32,16 +37,20 @@ class FineTuneError(RuntimeError):
 
 def openpcdet_tools_dir():
     """OpenPCDet's tools/ folder (holding train.py): $OPENPCDET_ROOT/tools, else next to the pcdet package."""
+    from .openpcdet import pcdet_package_dir
+
     candidates = []
     if os.environ.get("OPENPCDET_ROOT"):
         candidates.append(Path(os.environ["OPENPCDET_ROOT"]).expanduser() / "tools")
-    import pcdet
-    candidates.append(Path(pcdet.__file__).resolve().parents[1] / "tools")
+    package = pcdet_package_dir()
+    if package is not None:
+        candidates.append(package.parent / "tools")
     for candidate in candidates:
         if (candidate / "train.py").is_file():
             return candidate.resolve()
+    looked = ", ".join(map(str, candidates)) or "nowhere: pcdet does not import and OPENPCDET_ROOT is not set"
     raise FineTuneError(
-        f"OpenPCDet's tools/train.py not found (looked in {', '.join(map(str, candidates))}): fine-tuning runs "
+        f"OpenPCDet's tools/train.py not found (looked in {looked}): fine-tuning runs "
         "OpenPCDet's own training script; install OpenPCDet from its source tree (`python setup.py develop`) or "
         "set OPENPCDET_ROOT to the checkout")
 
@@ -164,3 +173,58 @@ def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=pr
         if restore is not None:
             restore()
     return 0
+
+
+def hand_detector_config_to_openpcdet(cfg, cfg_file, argv):
+    """Train the detector config with OpenPCDet's own tools/train.py (see `hand_off`); never returns.
+
+    Raises SystemExit naming `cfg_file`: with the exit code of the training, with the reason it could not
+    start, or, without OpenPCDet, with how to install it."""
+    from .openpcdet import pcdet_importable
+
+    if not pcdet_importable():
+        raise SystemExit(
+            f"{cfg_file}: MODEL.NAME {cfg.MODEL.NAME!r} is a detector config. Fine-tuning needs OpenPCDet: install "
+            "it from its source (github.com/open-mmlab/OpenPCDet: `pip install -r requirements.txt && python "
+            "setup.py develop`), then run `python tools/finetune.py --cfg_file <detector config> "
+            "--pretrained_model <BEV-MAE checkpoint>`.")
+    from ..transfer import PretrainedLoadError
+
+    try:
+        code = hand_off(cfg, cfg_file, argv=argv)
+    except (FineTuneError, PretrainedLoadError) as err:
+        raise SystemExit(f"{cfg_file}: {err}")
+    raise SystemExit(code)
+
+
+def build_parser():
+    parser = argparse.ArgumentParser(
+        description="Fine-tune a stock OpenPCDet detector from a BEV-MAE checkpoint: the detector config and "
+                    "every other flag go to OpenPCDet's own tools/train.py (its flags: --batch_size, --epochs, "
+                    "--pretrained_model, --launcher, ...), run from its tools/ folder with the plugin registered. "
+                    f"This project's {', '.join(_DROPPED)} are not passed on.")
+    parser.add_argument("--cfg_file", type=str, required=True, help="detector config (OpenPCDet yaml)")
+    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
+                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
+    return parser
+
+
+def main(argv=None):
+    """`tools/finetune.py`: the detector config goes to OpenPCDet's tools/train.py; a pre-training config is
+    refused with a pointer to tools/train.py."""
+    from ..schema import load_config
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args, _ = build_parser().parse_known_args(argv)  # the other flags are OpenPCDet's train.py's to check
+    try:
+        cfg = load_config(args.cfg_file, args.set_cfgs, validate=False)
+    except ConfigError as err:
+        raise SystemExit(f"config error in {args.cfg_file}: {err}")
+    name = (cfg.get("MODEL") or {}).get("NAME")
+    if not name:
+        raise SystemExit(f"{args.cfg_file}: no MODEL.NAME; give an OpenPCDet detector config")
+    if name in MASKING_STEPS:
+        raise SystemExit(f"{args.cfg_file}: MODEL.NAME {name!r} is a pre-training config; pre-train with "
+                         f"`python tools/train.py --cfg_file {args.cfg_file}`, then fine-tune a detector config "
+                         "here with --pretrained_model <the checkpoint>")
+    hand_detector_config_to_openpcdet(cfg, args.cfg_file, argv)

@@ -1,7 +1,8 @@
 """The bridge into OpenPCDet, and the only module of the project that imports `pcdet`.
 
 `import pcdet_bevmae` calls `register_if_available()`. When `pcdet` is importable, this adds the following
-to a stock OpenPCDet (master, 0.6) without editing it:
+to a stock OpenPCDet (master, 0.6) without editing its files, so that OpenPCDet's own config loader,
+`build_dataloader`, `build_network`, `build_optimizer` and `train_model` pre-train from this project's configs:
 
 | part | where it goes |
 |---|---|
@@ -11,9 +12,16 @@ to a stock OpenPCDet (master, 0.6) without editing it:
 | collate of the masking outputs, around the stock collate | `DatasetTemplate.collate_batch` |
 | label-free pre-training: no gt assert, no empty-box resampling, gt_sampling and CBGS off | `DatasetTemplate.__init__` / `prepare_data` |
 
-A data config is a BEV-MAE one when its DATA_PROCESSOR lists `bev_mae_masking`. Every other config (every stock
-detector) takes OpenPCDet's own code paths, unchanged. Without `pcdet` nothing is registered and nothing fails;
-if `pcdet` is there but does not import (e.g. CUDA ops not built), a warning says why.
+The three `DatasetTemplate` methods are the only stock code replaced, and only because OpenPCDet has no
+registry for them: every dataset class (Waymo, nuScenes, a user's own) inherits them, and pre-training must
+reach all of them. Stock `prepare_data` asserts boxes and re-samples a frame with none (a label-free scan has
+none), `__init__` builds gt_sampling and CBGS from labels, and the stock collate stacks every key, which the
+ragged masking outputs (per-sample cell lists) are not. Each wrapper calls the stock method unchanged unless
+the data config is a BEV-MAE one, i.e. its DATA_PROCESSOR lists `bev_mae_masking`; so every other config (every
+stock detector) takes OpenPCDet's own code paths, and its batches are identical with and without
+`import pcdet_bevmae` (tests/test_openpcdet_stock_batches.py, tests/test_openpcdet_pipeline.py). Without `pcdet`
+nothing is registered and nothing fails; if `pcdet` is there but does not import (e.g. CUDA ops not built), a
+warning says why.
 
 Note: OpenPCDet's `load_data_to_gpu` turns every ndarray into float32, index arrays included; the BEV-MAE
 modules cast `voxel_masked`, `bev_mask_cells` and `bev_mask_point_cell` back with `.bool()` / `.long()`
@@ -24,6 +32,7 @@ import importlib.util
 import logging
 import os
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -50,6 +59,23 @@ def register_if_available():
                       "OpenPCDet", RuntimeWarning, stacklevel=2)
         return False
     return True
+
+
+def pcdet_importable():
+    """Whether `import pcdet` succeeds (OpenPCDet installed, or its source tree on the path)."""
+    try:
+        import pcdet  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def pcdet_package_dir():
+    """The folder of the importable `pcdet` package (OpenPCDet's tools/ is next to it in a source tree), or None."""
+    if not pcdet_importable():
+        return None
+    import pcdet
+    return Path(pcdet.__file__).resolve().parent
 
 
 def available():

@@ -1,4 +1,8 @@
-"""`tools/train.py`: BEV-MAE pre-training with OpenPCDet's command-line flags."""
+"""`tools/train.py`: BEV-MAE pre-training with OpenPCDet's command-line flags.
+
+`main` runs four steps: the config (a detector config is handed to OpenPCDet), the run's set-up (ranks, output
+folders, logger, device), the build (loader, model, optimizer, GradScaler), then the resume and the schedules.
+"""
 import argparse
 import datetime
 import logging
@@ -7,16 +11,19 @@ import random
 import shutil
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file, log_config_to_file
-from ..schema import validate_config
+from ..config import ConfigError, log_config_to_file, project_root
+from ..defaults import MASKING_STEPS
+from ..models.amp import amp_settings, keep_input_layer_fp32
+from ..schema import load_config, validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
-from ..models.amp import amp_settings, keep_input_layer_fp32
 from .optimization import build_optimizer, build_scheduler
 from .sync_bn import convert_sync_batchnorm
 from .trainer import TrainingError, train_model
@@ -60,14 +67,6 @@ def cfg_group_and_tag(cfg_file):
     return group, path.stem
 
 
-def project_root(cfg_file):
-    """The folder holding the config's `cfgs/` tree (for relative DATA_PATHs); else the working directory."""
-    parts = Path(cfg_file).resolve().parts
-    if "cfgs" in parts:
-        return Path(*parts[:len(parts) - 1 - parts[::-1].index("cfgs")])
-    return Path.cwd()
-
-
 def create_logger(log_file, rank):
     logger = logging.getLogger("pcdet_bevmae")
     logger.handlers.clear()
@@ -92,48 +91,47 @@ def set_random_seed(seed):
     torch.backends.cudnn.benchmark = False
 
 
-def refuse_detector_config(cfg, cfg_file, argv):
-    try:
-        import pcdet  # noqa: F401
-    except ImportError:
-        raise SystemExit(
-            f"{cfg_file}: MODEL.NAME {cfg.MODEL.NAME!r} is a detector config. Fine-tuning needs OpenPCDet: install "
-            "it from its source (github.com/open-mmlab/OpenPCDet: `pip install -r requirements.txt && python "
-            "setup.py develop`), then train the detector with OpenPCDet's tools/train.py and "
-            "--pretrained_model <BEV-MAE checkpoint>.")
-    # With OpenPCDet: its own tools/train.py trains the detector, the plugin registered and the pre-trained
-    # weights (--pretrained_model or MODEL.PRETRAINED_MODEL) loading through the reporting loader.
-    from ..compat.finetune import FineTuneError, hand_off
-    from ..transfer import PretrainedLoadError
-
-    try:
-        code = hand_off(cfg, cfg_file, argv=argv)
-    except (FineTuneError, PretrainedLoadError) as err:
-        raise SystemExit(f"{cfg_file}: {err}")
-    raise SystemExit(code)
-
-
-def main(argv=None):
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
+def load_training_config(parser, argv):
+    """(args, cfg) of a pre-training command line, the data checked against the config before anything is
+    written. A detector config goes to OpenPCDet's training instead (SystemExit with its exit code)."""
     # Detector configs go to OpenPCDet's tools/train.py, which has flags of its own: parse leniently first.
     args, unknown = parser.parse_known_args(argv)
     try:
-        cfg = cfg_from_yaml_file(args.cfg_file)
-        if args.set_cfgs:
-            cfg_from_list(args.set_cfgs, cfg)
-        if cfg.MODEL.NAME not in ("BEVMAE", "VoxelMAE"):
-            refuse_detector_config(cfg, args.cfg_file, argv)
+        cfg = load_config(args.cfg_file, args.set_cfgs, validate=False)
+        if cfg.MODEL.NAME not in MASKING_STEPS:
+            from ..compat.finetune import hand_detector_config_to_openpcdet
+            hand_detector_config_to_openpcdet(cfg, args.cfg_file, argv)
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")
         validate_config(cfg)
-        from ..datasets.preflight import check_data  # the data against the config, before anything is written
+        from ..datasets.preflight import check_data
         check_data(cfg.DATA_CONFIG, root_dir=project_root(args.cfg_file), class_names=cfg.CLASS_NAMES)
     except ConfigError as err:
         raise SystemExit(f"config error in {args.cfg_file}: {err}")
+    return args, cfg
 
-    world_size, rank, local_rank = init_distributed(args.launcher, args.tcp_port, args.local_rank,
-                                                   timeout_s=args.dist_timeout)
+
+@dataclass
+class Run:
+    """Where and how this process trains."""
+    cfg: Any
+    world_size: int
+    rank: int
+    batch_per_rank: int
+    epochs: int
+    output_dir: Path
+    ckpt_dir: Path
+    logger: logging.Logger
+    device: torch.device
+    amp_dtype: Any
+    use_scaler: bool
+    tb_log: Any
+
+
+def set_up(args, cfg):
+    """Join the ranks, then the output folders, the logger (with the arguments and the config), the device."""
+    world_size, rank, _ = init_distributed(args.launcher, args.tcp_port, args.local_rank,
+                                           timeout_s=args.dist_timeout)
     optim_cfg = cfg.OPTIMIZATION
     if args.batch_size is None:
         batch_per_rank = optim_cfg.BATCH_SIZE_PER_GPU
@@ -165,90 +163,124 @@ def main(argv=None):
     device = torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
     use_amp = args.use_amp or optim_cfg.USE_AMP
     amp_dtype, use_scaler = amp_settings(device.type, optim_cfg.AMP_DTYPE) if use_amp else (None, False)
-
     tb_log = None
     if rank == 0:
         from tensorboardX import SummaryWriter
         tb_log = SummaryWriter(log_dir=str(output_dir / "tensorboard"))
+    return Run(cfg, world_size, rank, batch_per_rank, epochs, output_dir, ckpt_dir, logger, device, amp_dtype,
+               use_scaler, tb_log)
 
+
+def build(args, run):
+    """(dataset, loader, sampler, model, optimizer, GradScaler or None) of the run, the model on its device."""
     from ..datasets import build_dataloader
     from ..models import build_network
 
+    cfg, device, logger = run.cfg, run.device, run.logger
     dataset, loader, sampler = build_dataloader(
-        cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=batch_per_rank, workers=args.workers, training=True,
-        seed=args.seed, logger=logger, root_dir=project_root(args.cfg_file), rank=rank, world_size=world_size,
-        pin_memory=device.type == "cuda")
+        cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=run.batch_per_rank, workers=args.workers, training=True,
+        seed=args.seed, logger=logger, root_dir=project_root(args.cfg_file), rank=run.rank,
+        world_size=run.world_size, pin_memory=device.type == "cuda")
     model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
-    if args.sync_bn and world_size > 1:
+    if args.sync_bn and run.world_size > 1:
         model = convert_sync_batchnorm(model, device)
     model.to(device)
-    if use_amp:
+    if run.amp_dtype is not None:
         keep_input_layer_fp32(model.backbone_3d)
-        logger.info(f"AMP on {device.type}: {str(amp_dtype).replace('torch.', '')} autocast"
-                    f"{' with a GradScaler' if use_scaler else ''}; the encoder's first layer (point features) "
+        logger.info(f"AMP on {device.type}: {str(run.amp_dtype).replace('torch.', '')} autocast"
+                    f"{' with a GradScaler' if run.use_scaler else ''}; the encoder's first layer (point features) "
                     "and the losses in fp32")
-    optimizer = build_optimizer(model, optim_cfg)
+    optimizer = build_optimizer(model, cfg.OPTIMIZATION)
+    scaler = (torch.amp.GradScaler(device.type, init_scale=cfg.OPTIMIZATION.LOSS_SCALE_FP16)
+              if run.use_scaler else None)
+    return dataset, loader, sampler, model, optimizer, scaler
 
+
+def resume(args, run, model, optimizer):
+    """(start epoch, start iteration): the pre-trained weights, then the checkpoint of --ckpt or the newest
+    readable one of the run's ckpt/ folder, if any."""
     if args.pretrained_model:
-        load_pretrained(model, args.pretrained_model, logger=logger)
-
-    start_epoch, start_iter = 0, 0
+        load_pretrained(model, args.pretrained_model, logger=run.logger)
     if args.ckpt:
         path, state = args.ckpt, load_checkpoint(args.ckpt)
     else:
-        path, state = find_resume_checkpoint(ckpt_dir, logger=logger)
-    if state is not None:
-        load_model_state(model, state["model_state"], strict=True, logger=logger)
-        if state.get("optimizer_state") is not None:
-            optimizer.load_state_dict(state["optimizer_state"])
-        start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
-        logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
+        path, state = find_resume_checkpoint(run.ckpt_dir, logger=run.logger)
+    if state is None:
+        return 0, 0
+    load_model_state(model, state["model_state"], strict=True, logger=run.logger)
+    if state.get("optimizer_state") is not None:
+        optimizer.load_state_dict(state["optimizer_state"])
+    start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
+    run.logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
+    return start_epoch, start_iter
 
+
+def wrap_distributed(model, device):
     if is_distributed():   # as OpenPCDet: any launcher wraps the model, one process included
         ids = [device.index] if device.type == "cuda" else None
-        model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
-    scheduler, warmup = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
-                                        last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
-    scaler = torch.amp.GradScaler(device.type, init_scale=optim_cfg.LOSS_SCALE_FP16) if use_scaler else None
+        return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
+    return model
 
+
+def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter):
+    """The schedules from the start epoch on, the training, and its summary. Returns the per-epoch mean losses."""
+    cfg, logger, optim_cfg = run.cfg, run.logger, run.cfg.OPTIMIZATION
+    scheduler, warmup = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=run.epochs,
+                                        last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
     picture = None
-    if rank == 0 and optim_cfg.BEV_PICTURE_INTERVAL > 0:
+    if run.rank == 0 and optim_cfg.BEV_PICTURE_INTERVAL > 0:
         from ..viz.training_picture import TrainingPicture
         picture = TrainingPicture(cfg, optim_cfg.BEV_PICTURE_INTERVAL, logger)
 
+    group, tag = cfg_group_and_tag(args.cfg_file)
     logger.info(f"**********************Start training {group}/{tag}({args.extra_tag})**********************")
     try:
         epoch_means, first_loss, stats = train_model(
-            model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, epochs, start_iter, rank,
-            tb_log, ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
+            model, optimizer, loader, sampler, scheduler, optim_cfg, run.device, start_epoch, run.epochs, start_iter,
+            run.rank, run.tb_log, run.ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
             max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress,
-            warmup=warmup, amp_dtype=amp_dtype, picture=picture)
+            warmup=warmup, amp_dtype=run.amp_dtype, picture=picture)
     except TrainingError as err:   # raised on every rank together; said once
-        if rank == 0:
+        if run.rank == 0:
             logger.error(f"training stopped: {err}")
         if is_distributed():
             torch.distributed.destroy_process_group()
         raise SystemExit(1)
-    if rank == 0:
+    finish(run, model, epoch_means, first_loss, stats)
+    return epoch_means
+
+
+def finish(run, model, epoch_means, first_loss, stats):
+    logger = run.logger
+    if run.rank == 0:
         if epoch_means:
             first, last = epoch_means[0], epoch_means[-1]
             logger.info(f"loss at start {first_loss:.4f}; mean loss of the first epoch {first:.4f}, of the last "
                         f"{last:.4f} ({100 * (last - first) / first:+.1f}%)")
-        final = ckpt_dir / f"checkpoint_epoch_{epochs}.pth"
+        final = run.ckpt_dir / f"checkpoint_epoch_{run.epochs}.pth"
         logger.info(f"**********************End training; checkpoint: {final}**********************")
-        if tb_log is not None:
-            tb_log.close()
+        if run.tb_log is not None:
+            run.tb_log.close()
     if stats["skipped"]:
         logger.info(f"iterations skipped for a non-finite loss: {stats['skipped']}")
     if is_distributed():
         spread = max_parameter_spread(model)
         steps = gather_objects(stats["steps"])
-        logger.info(f"largest parameter difference between the {world_size} ranks: {spread:.3g}; optimizer steps "
-                    f"per rank: {steps}")
+        logger.info(f"largest parameter difference between the {run.world_size} ranks: {spread:.3g}; optimizer "
+                    f"steps per rank: {steps}")
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
-    return epoch_means
+
+
+def main(argv=None):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args, cfg = load_training_config(build_parser(), argv)
+    run = set_up(args, cfg)
+    _, loader, sampler, model, optimizer, scaler = build(args, run)
+    start_epoch, start_iter = resume(args, run, model, optimizer)
+    model = wrap_distributed(model, run.device)
+    return train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter)
 
 
 if __name__ == "__main__":
