@@ -1,6 +1,6 @@
-"""Dataset registry (plain dict, as in OpenPCDet) and the pre-training DataLoader."""
+"""Dataset registry (`__all__`, a plain dict as in OpenPCDet: registry.READERS plus CombinedDataset) and the
+pre-training DataLoader."""
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -11,10 +11,10 @@ from .dataset import BadSampleError, PretrainDataset, collate_batch
 from .combined import CombinedDataset
 from .folder import FolderDataset
 from .nuscenes import NuScenesDataset
+from .registry import READERS, resolve_data_path
 from .waymo import WaymoDataset
 
-__all__ = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset}
-__all__["NuScenesDataset"] = NuScenesDataset
+__all__ = READERS
 __all__["CombinedDataset"] = CombinedDataset
 
 
@@ -25,15 +25,6 @@ class EpochDistributedSampler(DistributedSampler):
     def __iter__(self):
         epoch = self.epoch
         return ((epoch, index) for index in super().__iter__())
-
-
-def resolve_data_path(data_path, root_dir=None):
-    """Absolute as given; a relative path is tried in the working directory, then under the project root."""
-    path = Path(data_path).expanduser()
-    if path.is_absolute() or path.exists() or root_dir is None:
-        return path
-    candidate = Path(root_dir) / path
-    return candidate if candidate.exists() else path
 
 
 def _worker_init(worker_id, seed):

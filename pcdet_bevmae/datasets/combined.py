@@ -35,6 +35,7 @@ from ..config import ConfigError, merge_new_config, project_root
 from ..schema import apply_columns
 from ..processor.sample_rng import STREAM_SOURCES
 from .dataset import PretrainDataset
+from .registry import READERS, resolve_data_path
 
 SOURCE_KEY = "_combined_source"
 SOURCE_ONLY_KEYS = ("WEIGHT", "SHIFT_COOR", "NAME")
@@ -46,8 +47,6 @@ def _source_name(cfg, index):
 
 class CombinedDataset(PretrainDataset):
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
-        from . import __all__ as registry, resolve_data_path
-
         dataset_cfg = copy.deepcopy(dataset_cfg)
         encoding = dataset_cfg.POINT_FEATURE_ENCODING
         encoding.setdefault("src_feature_list", list(encoding.used_feature_list))
@@ -74,12 +73,12 @@ class CombinedDataset(PretrainDataset):
             if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight < 0:
                 raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].WEIGHT = {weight!r}: a non-negative number")
             shift = cfg.get("SHIFT_COOR")
-            if cfg.DATASET not in registry or cfg.DATASET == "CombinedDataset":
-                known = sorted(k for k in registry if k != "CombinedDataset")
+            if cfg.DATASET not in READERS or cfg.DATASET == "CombinedDataset":
+                known = sorted(k for k in READERS if k != "CombinedDataset")
                 raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].DATASET = {cfg.DATASET!r}: use one of {known}")
             for key in SOURCE_ONLY_KEYS:
                 cfg.pop(key, None)
-            source = registry[cfg.DATASET](dataset_cfg=cfg, class_names=class_names, training=training,
+            source = READERS[cfg.DATASET](dataset_cfg=cfg, class_names=class_names, training=training,
                                            root_path=resolve_data_path(cfg.DATA_PATH, project_root()), logger=logger)
             self.sources.append(source)
             self.names.append(name)
