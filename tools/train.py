@@ -1,4 +1,5 @@
-"""BEV-MAE pre-training. Flags as OpenPCDet's tools/train.py; see `python tools/train.py --help`."""
+"""BEV-MAE pre-training. Flags as OpenPCDet's tools/train.py; see `python tools/train.py --help`. A detector config is
+handed to OpenPCDet's training, as tools/finetune.py does."""
 import sys
 import warnings
 from pathlib import Path
