@@ -43,7 +43,7 @@ def _one_frame_dataset(cfg, frame, seed):
         def __len__(self):
             return 1
 
-        def get_sample(self, index):
+        def get_sample(self, index, context=None):
             columns = len(self.dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
             return {"points": load_scan(frame, columns), "frame_id": Path(frame).name}
 
