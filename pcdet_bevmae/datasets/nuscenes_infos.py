@@ -208,25 +208,17 @@ def scenes_outside_the_splits(on_disk, scene_splits, version, max_sweeps):
             f"{info_file_name(max_sweeps, ALL_SPLIT)} for pre-training (it reads no labels)")
 
 
-def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_annos=True, verbose=True, log=print,
-                         split="official"):
-    """Write the info files; returns a summary dict (frames per split, skipped scenes and frames, sweep files).
-
-    split: "official" (the release's splits, one file each) or "all" (every scene on disk in one file,
-    nuscenes_infos_<S>sweeps_all.pkl, whatever the splits say). With "official", a dataset none of whose scenes on
-    disk is in the release's splits raises ValueError (naming them and the release they belong to) before anything
-    is written."""
+def _check_build_args(version, split, max_sweeps):
     if version not in VERSION_SPLITS:
         raise ValueError(f"--version {version!r}: use one of {sorted(VERSION_SPLITS)}")
     if split not in SPLIT_CHOICES:
         raise ValueError(f"--split {split!r}: use one of {list(SPLIT_CHOICES)}")
     if max_sweeps < 1:
         raise ValueError(f"--max_sweeps {max_sweeps}: at least 1")
-    devkit = _devkit()
-    NuScenes, _, create_splits_scenes, _ = devkit
-    dataroot = resolve_dataroot(root, version)
-    start = time.time()
-    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+
+
+def _scene_splits(nusc, version, split, create_splits_scenes, dataroot, max_sweeps):
+    """(scene token -> split name, scenes without lidar files, scenes on disk outside the release's splits)."""
     scene_splits = create_splits_scenes()
     split_of_scene = {}
     for name_split, devkit_split in VERSION_SPLITS[version].items():
@@ -251,8 +243,11 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
                          f"(e.g. {_names(unavailable, 3)}): expected samples/LIDAR_TOP/*.pcd.bin there")
     if not scene_split:
         raise ValueError(scenes_outside_the_splits(on_disk, scene_splits, version, max_sweeps))
-    builder = InfoBuilder(nusc, dataroot, max_sweeps, devkit)
-    splits = [ALL_SPLIT] if split == ALL_SPLIT else list(VERSION_SPLITS[version])
+    return scene_split, unavailable, outside
+
+
+def _split_infos(nusc, builder, scene_split, splits, with_annos, labelled, verbose):
+    """(split name -> infos of its key frames with a lidar file, number of key frames without one)."""
     infos = {name_split: [] for name_split in splits}
     missing_key_frames = 0
     samples = nusc.sample
@@ -261,7 +256,6 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
         samples = tqdm(samples, desc="nuScenes infos", unit="sample", disable=not verbose)
     except ImportError:
         pass
-    labelled = version != "v1.0-test"
     for sample in samples:
         sample_split = scene_split.get(sample["scene_token"])
         if sample_split is None:
@@ -271,6 +265,49 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
             continue
         infos[sample_split].append(builder.sample_info(sample, with_annos=with_annos and labelled
                                                        and sample_split != "test"))
+    return infos, missing_key_frames
+
+
+def _log_summary(log, summary, root):
+    dataroot, version = summary["dataroot"], summary["version"]
+    unavailable, outside = summary["scenes_without_lidar"], summary["scenes_outside_the_splits"]
+    frames = ", ".join(f"{split} {n}" for split, n in summary["frames"].items())
+    log(f"nuScenes {version}: {frames} frames -> {dataroot}")
+    if unavailable:
+        log(f"  {len(unavailable)} scene(s) skipped, their first lidar file is missing: {unavailable[:5]}")
+    if outside:
+        log(f"  {len(outside)} scene(s) on disk are in none of {version}'s splits and were left out: "
+            f"{_names(outside)}; --split all takes every scene on disk")
+    if summary["missing_key_frames"]:
+        log(f"  {summary['missing_key_frames']} key frame(s) skipped, lidar file missing")
+    if summary["missing_sweep_files"]:
+        log(f"  {summary['missing_sweep_files']} of {summary['sweep_files']} sweep files listed are missing; the "
+            "reader skips them")
+    if Path(dataroot) == Path(root):
+        log(f"  note: the reader opens DATA_PATH/VERSION; link it here: mkdir -p data/nuscenes && "
+            f"ln -s {Path(root).resolve()} data/nuscenes/{version}")
+
+
+def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_annos=True, verbose=True, log=print,
+                         split="official"):
+    """Write the info files; returns a summary dict (frames per split, skipped scenes and frames, sweep files).
+
+    split: "official" (the release's splits, one file each) or "all" (every scene on disk in one file,
+    nuscenes_infos_<S>sweeps_all.pkl, whatever the splits say). With "official", a dataset none of whose scenes on
+    disk is in the release's splits raises ValueError (naming them and the release they belong to) before anything
+    is written."""
+    _check_build_args(version, split, max_sweeps)
+    devkit = _devkit()
+    NuScenes, _, create_splits_scenes, _ = devkit
+    dataroot = resolve_dataroot(root, version)
+    start = time.time()
+    nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=verbose)
+    scene_split, unavailable, outside = _scene_splits(nusc, version, split, create_splits_scenes, dataroot,
+                                                      max_sweeps)
+    builder = InfoBuilder(nusc, dataroot, max_sweeps, devkit)
+    splits = [ALL_SPLIT] if split == ALL_SPLIT else list(VERSION_SPLITS[version])
+    infos, missing_key_frames = _split_infos(nusc, builder, scene_split, splits, with_annos,
+                                             version != "v1.0-test", verbose)
 
     written = {}
     for name_split, split_infos in infos.items():
@@ -287,18 +324,5 @@ def build_nuscenes_infos(root, version="v1.0-trainval", max_sweeps=10, with_anno
                "sweep_files": len(sweep_paths), "missing_sweep_files": missing_sweeps,
                "seconds": round(time.time() - start, 1)}
     if log is not None:
-        frames = ", ".join(f"{split} {n}" for split, n in summary["frames"].items())
-        log(f"nuScenes {version}: {frames} frames -> {dataroot}")
-        if unavailable:
-            log(f"  {len(unavailable)} scene(s) skipped, their first lidar file is missing: {unavailable[:5]}")
-        if outside:
-            log(f"  {len(outside)} scene(s) on disk are in none of {version}'s splits and were left out: "
-                f"{_names(outside)}; --split all takes every scene on disk")
-        if missing_key_frames:
-            log(f"  {missing_key_frames} key frame(s) skipped, lidar file missing")
-        if missing_sweeps:
-            log(f"  {missing_sweeps} of {len(sweep_paths)} sweep files listed are missing; the reader skips them")
-        if Path(dataroot) == Path(root):
-            log(f"  note: the reader opens DATA_PATH/VERSION; link it here: mkdir -p data/nuscenes && "
-                f"ln -s {Path(root).resolve()} data/nuscenes/{version}")
+        _log_summary(log, summary, root)
     return summary
