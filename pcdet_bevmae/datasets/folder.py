@@ -56,8 +56,8 @@ class FolderDataset(PretrainDataset):
         self.num_columns = len(self.columns)
         if logger is not None:
             used = list(dataset_cfg.POINT_FEATURE_ENCODING.used_feature_list)
-            logger.info(f"Folder dataset {self.root_path}: {len(self.files)} of {len(self.all_files)} scans (every "
-                        f"{interval}th, SAMPLED_INTERVAL), columns {self.columns}, encoder features {used}")
+            logger.info(f"Folder dataset {self.root_path}: {len(self.files)} of {len(self.all_files)} scans "
+                        f"(SAMPLED_INTERVAL {interval}), columns {self.columns}, encoder features {used}")
 
     def __len__(self):
         return len(self.files)

@@ -11,7 +11,7 @@ MAX_SWEEPS below the number of sweeps + 1, a random subset is taken (as OpenPCDe
 sample's own random stream so that a run repeats exactly. A missing sweep file is skipped and counted; a
 missing or unreadable key frame makes the sample bad (it is replaced).
 
-DROP_REPEATED_SWEEPS (default False, as OpenPCDet): when a scene's history runs out the infos repeat a sweep, and
+DROP_REPEATED_SWEEPS (default False, as in OpenPCDet): when a scene's history runs out the infos repeat a sweep, and
 a scene's first frame lists itself 9 times, so its points are merged 10 times over; True merges each file once.
 """
 import pickle
@@ -84,7 +84,7 @@ class NuScenesDataset(PretrainDataset):
         self.missing_sweeps = 0
         available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
         if logger is not None:
-            logger.info(f"nuScenes {self.version} {self.mode}: {len(self.infos)} frames (every {interval}th), "
+            logger.info(f"nuScenes {self.version} {self.mode}: {len(self.infos)} frames (SAMPLED_INTERVAL {interval}), "
                         f"key frame + {min(self.max_sweeps, available) - 1} sweeps each")
             if self.max_sweeps > available:
                 logger.warning(f"DATA_CONFIG.MAX_SWEEPS = {self.max_sweeps} but some infos list only "

@@ -51,7 +51,7 @@ def row_steps(path, counts, rows=CONTENT_ROWS):
     """{count: median step between consecutive rows' x, y, z} of a `.bin` file's first values read as `count`
     columns (None where fewer than 16 rows).
 
-    A lidar driver writes points in firing order, so read with the right column count consecutive points lie
+    A lidar driver writes points in firing order, so, read with the right column count, consecutive points lie
     centimetres apart, and with a wrong one each row's x, y, z come from different columns (metres apart)."""
     values = np.fromfile(path, dtype=np.float32, count=rows * max(counts)).astype(np.float64)
     steps = {}

@@ -29,7 +29,7 @@ class WaymoDataset(PretrainDataset):
             raise ValueError(f"no frames found for split {split!r} under {self.data_path}")
         if logger is not None:
             logger.info(f"Waymo {split}: {len(sequences)} sequences, {len(self.infos)} frames "
-                        f"(every {interval}th)")
+                        f"(SAMPLED_INTERVAL {interval})")
 
     def _sequence_dir(self, name):
         stem = Path(name).stem

@@ -216,7 +216,7 @@ def resume(args, run, model, optimizer):
 
 
 def wrap_distributed(model, device):
-    if is_distributed():   # as OpenPCDet: any launcher wraps the model, one process included
+    if is_distributed():   # as in OpenPCDet: any launcher wraps the model, one process included
         ids = [device.index] if device.type == "cuda" else None
         return torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
     return model
