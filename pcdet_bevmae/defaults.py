@@ -20,6 +20,17 @@ Point columns (DATA_CONFIG):
                                   columns, which must hold every shared feature.
     SUFFIXES: ['.bin', '.npy']    FolderDataset: the file endings read (searched recursively)
 
+Data (DATA_CONFIG, every dataset):
+    MAX_BAD_SAMPLE_FRACTION: 0.1  training stops when more than this fraction of the samples read were bad
+                                  (unreadable, wrong shape, no points in range; each is replaced and counted)
+    SEED: 0                       base seed of the per-sample random streams when the dataset is built outside
+                                  tools/train.py (which sets it from --seed)
+    DROP_REPEATED_SWEEPS: False   NuScenesDataset: drop the repeated sweeps of a scene's first frames
+    SOURCES[i].WEIGHT: 1.0        CombinedDataset: a source's share of each epoch, relative to the others
+
+Fine-tuning (the detector config's MODEL):
+    PRETRAINED_STRICT: True       fail when an encoder weight would keep its initial value; False loads what fits
+
 MODEL (NAME: BEVMAE):
     VFE.NAME: PointTokenVFE       MeanVFE features; masked voxels get the learnable token
     VFE.POINT_TOKEN: True         False drops masked voxels from the encoder input instead
@@ -84,6 +95,9 @@ AMP_DTYPE_NAMES = ("auto", "float16", "bfloat16")
 PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}
 
 FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
+DATA_DEFAULTS = {"MAX_BAD_SAMPLE_FRACTION": 0.1, "SEED": 0, "DROP_REPEATED_SWEEPS": False}
+SOURCE_DEFAULTS = {"WEIGHT": 1.0}
+FINETUNE_DEFAULTS = {"PRETRAINED_STRICT": True}
 COLUMNS_DATASETS = ("FolderDataset",)
 # Keys that `--set` may give although the config does not write them (the value replaces the default).
 OPTIONAL_KEYS = {"DATA_CONFIG.COLUMNS": FOLDER_DEFAULTS["COLUMNS"],

@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from ..config import ConfigError
-from ..defaults import MASKING_STEPS
+from ..defaults import FINETUNE_DEFAULTS, MASKING_STEPS
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
@@ -96,7 +96,7 @@ def _resolve_file(value, what, tools_dir):
 
 
 def pretrained_strict(model_cfg):
-    strict = model_cfg.get("PRETRAINED_STRICT", True)
+    strict = model_cfg.get("PRETRAINED_STRICT", FINETUNE_DEFAULTS["PRETRAINED_STRICT"])
     if not isinstance(strict, bool):
         raise FineTuneError(f"MODEL.PRETRAINED_STRICT = {strict!r}: True or False")
     return strict

@@ -32,6 +32,7 @@ import numpy as np
 from easydict import EasyDict
 
 from ..config import ConfigError, merge_new_config, project_root
+from ..defaults import SOURCE_DEFAULTS
 from ..schema import apply_columns
 from ..processor.sample_rng import STREAM_SOURCES
 from .dataset import PretrainDataset
@@ -69,7 +70,7 @@ class CombinedDataset(PretrainDataset):
         for i, entry in enumerate(sources_cfg):
             cfg = self._source_cfg(entry, dataset_cfg, i)
             name = _source_name(cfg, i)
-            weight = cfg.get("WEIGHT", 1.0)
+            weight = cfg.get("WEIGHT", SOURCE_DEFAULTS["WEIGHT"])
             if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight < 0:
                 raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].WEIGHT = {weight!r}: a non-negative number")
             shift = cfg.get("SHIFT_COOR")

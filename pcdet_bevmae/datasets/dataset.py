@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import torch.utils.data as torch_data
 
+from ..defaults import DATA_DEFAULTS
 from ..processor import DataProcessor
 from ..processor.sample_rng import RNG_KEY, STREAM_REPLACE, SampleContext
 from .augmentor import LabelFreeAugmentor
@@ -39,7 +40,7 @@ class PretrainDataset(torch_data.Dataset):
         self.logger = logger
         self.root_path = Path(root_path if root_path is not None else dataset_cfg.DATA_PATH)
         self.mode = "train" if training else "test"
-        self.seed = int(dataset_cfg.get("SEED", 0))
+        self.seed = int(dataset_cfg.get("SEED", DATA_DEFAULTS["SEED"]))
         self.point_cloud_range = np.array(dataset_cfg.POINT_CLOUD_RANGE, dtype=np.float32)
         self.point_feature_encoder = PointFeatureEncoder(dataset_cfg.POINT_FEATURE_ENCODING)
         self.data_augmentor = LabelFreeAugmentor(dataset_cfg.get("DATA_AUGMENTOR")) if training else None

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
+from ..defaults import DATA_DEFAULTS
 from ..processor.sample_rng import STREAM_SWEEPS
 from .dataset import PretrainDataset
 from .io import load_scan
@@ -80,7 +81,7 @@ class NuScenesDataset(PretrainDataset):
                              f"nuscenes_infos_{self.max_sweeps}sweeps_all.pkl")
         # OpenPCDet merges what the infos list, repeats included: the first frame of a scene lists itself 9 times
         # (so its points are there 10 times), the next ones repeat their earliest sweep. True merges each file once.
-        self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", False))
+        self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", DATA_DEFAULTS["DROP_REPEATED_SWEEPS"]))
         self.missing_sweeps = 0
         available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
         if logger is not None:

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from ..config import ConfigError, log_config_to_file, project_root
-from ..defaults import MASKING_STEPS
+from ..defaults import DATA_DEFAULTS, MASKING_STEPS
 from ..models.amp import amp_settings, keep_input_layer_fp32
 from ..schema import load_config, validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
@@ -239,7 +239,8 @@ def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, sta
             model, optimizer, loader, sampler, scheduler, optim_cfg, run.device, start_epoch, run.epochs, start_iter,
             run.rank, run.tb_log, run.ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
-            max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", 0.1), show_bar=not args.no_progress,
+            max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", DATA_DEFAULTS["MAX_BAD_SAMPLE_FRACTION"]),
+            show_bar=not args.no_progress,
             warmup=warmup, amp_dtype=run.amp_dtype, picture=picture)
     except TrainingError as err:   # raised on every rank together; said once
         if run.rank == 0:

@@ -176,10 +176,10 @@ def support_conv3x3(block, sparse_conv, x_occ, occupied, shape, cells):
     cells dilated by one (the support S). BatchNorm's training statistics over all N = B*H*W positions follow
     from the values on S and the count of zeros elsewhere (models/support_batchnorm.py, which also gives the
     analytic backward), and the running statistics are updated as BatchNorm2d does (unbiased variance, same
-    momentum). Dense and support evaluation give the same outputs at every cell (a requested cell outside S has conv value 0, as in
-    the dense map), the same statistics, and the same gradients for the parameters and for the map at every
-    occupied cell (the 3x3 neighbourhood of an occupied cell lies in S). The map's gradient at empty cells is
-    left 0 (the dense conv gives them one, which the encoder's sparse-to-dense step discards).
+    momentum). Dense and support evaluation give the same outputs at every cell (a requested cell outside S has
+    conv value 0, as in the dense map), the same statistics, and the same gradients for the parameters and for
+    the map at every occupied cell (the 3x3 neighbourhood of an occupied cell lies in S). The map's gradient at
+    empty cells is left 0 (the dense conv gives them one, which the encoder's sparse-to-dense step discards).
     """
     conv, bn = block[0], block[1]
     b, c, h, w = shape
@@ -227,7 +227,8 @@ class BEVMAEDecoder(nn.Module):
             self.blocks = ResBlock(input_channels)
         elif self.decoder_type == "transformer":
             self.blocks = WindowTransformerBlock(input_channels, window_size=int(model_cfg.WINDOW_SIZE),
-                                                 num_heads=int(model_cfg.NUM_HEADS), mlp_ratio=float(model_cfg.MLP_RATIO))
+                                                 num_heads=int(model_cfg.NUM_HEADS),
+                                                 mlp_ratio=float(model_cfg.MLP_RATIO))
         if not (predict_coords or predict_density):
             raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
