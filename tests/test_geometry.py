@@ -1,0 +1,57 @@
+"""geometry.py against hand-computed grids, cells and targets."""
+import numpy as np
+import pytest
+from easydict import EasyDict
+
+from pcdet_bevmae.geometry import (BevCells, GeometryError, cells_per_side, from_target, grid_of,
+                                   point_voxel_indices, target_scale, to_target, voxel_centres, voxel_grid_size)
+
+RANGE = [0.0, -3.2, -2.0, 6.4, 3.2, 4.0]
+VOXEL = [0.1, 0.1, 0.15]
+
+
+def test_grid_sizes_by_hand():
+    assert voxel_grid_size(RANGE, VOXEL).tolist() == [64, 64, 40]
+    assert voxel_grid_size([-75.2, -75.2, -2, 75.2, 75.2, 4], VOXEL).tolist() == [1504, 1504, 40]   # Waymo
+    assert cells_per_side([1504, 1504, 40], 8) == (188, 188)
+    assert cells_per_side([65, 60, 40], 8) == (9, 8)       # a partial cell counts, as the padded convs give
+
+
+def test_grid_of_takes_the_last_grid_step_and_names_a_missing_one():
+    data = EasyDict(POINT_CLOUD_RANGE=RANGE, DATA_PROCESSOR=[
+        EasyDict(NAME="transform_points_to_voxels", VOXEL_SIZE=[0.2, 0.2, 0.3]),
+        EasyDict(NAME="bev_mae_masking"),
+        EasyDict(NAME="transform_points_to_voxels", VOXEL_SIZE=VOXEL)])
+    pcr, voxel, grid = grid_of(data)
+    assert pcr.dtype == np.float32 and voxel == VOXEL and grid.tolist() == [64, 64, 40]
+    with pytest.raises(GeometryError, match="transform_points_to_voxels"):
+        grid_of(EasyDict(POINT_CLOUD_RANGE=RANGE, DATA_PROCESSOR=[EasyDict(NAME="shuffle_points")]))
+
+
+def test_point_voxels_include_the_low_edge_and_exclude_the_high_one():
+    points = np.array([[0.0, -3.2, -2.0], [0.05, 0.0, 0.0], [6.4, 0.0, 0.0], [-0.01, 0.0, 0.0], [6.399, 3.199, 3.99]])
+    idx, inside, grid = point_voxel_indices(points, VOXEL, RANGE)
+    assert inside.tolist() == [True, True, False, False, True]
+    assert idx[0].tolist() == [0, 0, 0] and idx[1].tolist() == [0, 32, 13] and idx[4].tolist() == [63, 63, 39]
+
+
+def test_cell_centres_and_targets_by_hand():
+    cells = BevCells.of(RANGE, VOXEL, 8)
+    assert cells.shape == (8, 8)
+    np.testing.assert_allclose(cells.cell_size, [0.8, 0.8], rtol=1e-6)
+    # cell row y=1, column x=2: x in [1.6, 2.4), y in [-2.4, -1.6); centre height the middle of [-2, 4]
+    np.testing.assert_allclose(cells.centres([1], [2]), [[2.0, -2.0, 1.0]], rtol=1e-6)
+    np.testing.assert_allclose(cells.target_scale("normalized"), [0.8, 0.8, 6.0], rtol=1e-6)
+    assert cells.target_scale("absolute").tolist() == [1.0, 1.0, 1.0]
+
+    point = np.array([[2.3, -1.7, 3.4]])
+    target = to_target(point, cells.centres([1], [2]), cells.target_scale("normalized"))
+    np.testing.assert_allclose(target, [[0.3 / 0.8, 0.3 / 0.8, 2.4 / 6.0]], rtol=1e-5)
+    np.testing.assert_allclose(from_target(target, cells.centres([1], [2]), cells.target_scale("normalized")),
+                               point, rtol=1e-6)
+
+
+def test_voxel_centres_and_voxel_targets_by_hand():
+    centres = voxel_centres([[13, 32, 0]], VOXEL, RANGE)      # (z, y, x)
+    np.testing.assert_allclose(centres, [[0.05, 0.05, -2.0 + 13.5 * 0.15]], rtol=1e-9)
+    np.testing.assert_allclose(target_scale("normalized", VOXEL, np.float64), VOXEL)
