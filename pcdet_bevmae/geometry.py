@@ -57,6 +57,12 @@ def point_voxel_indices(points, voxel_size, point_cloud_range):
     return idx, inside, grid
 
 
+def voxel_keys(voxel_zyx, grid_size):
+    """int64 [M] one number per voxel given as (z, y, x) indices: (z * Y + y) * X + x."""
+    zyx = np.asarray(voxel_zyx, dtype=np.int64).reshape(-1, 3)
+    return (zyx[:, 0] * int(grid_size[1]) + zyx[:, 1]) * int(grid_size[0]) + zyx[:, 2]
+
+
 def cells_per_side(grid_size, stride):
     """(W, H) BEV cells of `stride` voxels along x and y: ceil(grid / stride)."""
     return -(-int(grid_size[0]) // stride), -(-int(grid_size[1]) // stride)

@@ -4,7 +4,8 @@ import pytest
 from easydict import EasyDict
 
 from pcdet_bevmae.geometry import (BevCells, GeometryError, cells_per_side, from_target, grid_of,
-                                   point_voxel_indices, target_scale, to_target, voxel_centres, voxel_grid_size)
+                                   point_voxel_indices, target_scale, to_target, voxel_centres, voxel_grid_size,
+                                   voxel_keys)
 
 RANGE = [0.0, -3.2, -2.0, 6.4, 3.2, 4.0]
 VOXEL = [0.1, 0.1, 0.15]
@@ -55,3 +56,9 @@ def test_voxel_centres_and_voxel_targets_by_hand():
     centres = voxel_centres([[13, 32, 0]], VOXEL, RANGE)      # (z, y, x)
     np.testing.assert_allclose(centres, [[0.05, 0.05, -2.0 + 13.5 * 0.15]], rtol=1e-9)
     np.testing.assert_allclose(target_scale("normalized", VOXEL, np.float64), VOXEL)
+
+
+def test_voxel_keys_number_each_voxel_once():
+    assert voxel_keys([[1, 2, 3], [0, 0, 9]], [10, 20, 5]).tolist() == [(1 * 20 + 2) * 10 + 3, 9]
+    every = np.stack(np.meshgrid(range(5), range(20), range(10), indexing="ij"), -1).reshape(-1, 3)
+    assert sorted(voxel_keys(every, [10, 20, 5]).tolist()) == list(range(1000))

@@ -61,21 +61,19 @@ def register_if_available():
     return True
 
 
+def pcdet_package_dir():
+    """The folder of the importable `pcdet` package (OpenPCDet's tools/ is next to it in a source tree), or None
+    when `import pcdet` fails."""
+    try:
+        import pcdet
+    except ImportError:
+        return None
+    return Path(pcdet.__file__).resolve().parent
+
+
 def pcdet_importable():
     """Whether `import pcdet` succeeds (OpenPCDet installed, or its source tree on the path)."""
-    try:
-        import pcdet  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def pcdet_package_dir():
-    """The folder of the importable `pcdet` package (OpenPCDet's tools/ is next to it in a source tree), or None."""
-    if not pcdet_importable():
-        return None
-    import pcdet
-    return Path(pcdet.__file__).resolve().parent
+    return pcdet_package_dir() is not None
 
 
 def available():

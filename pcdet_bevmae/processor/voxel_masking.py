@@ -20,7 +20,7 @@ from functools import partial
 import numpy as np
 
 from ..defaults import VOXEL_MASKING_DEFAULTS
-from ..geometry import point_voxel_indices, target_scale, voxel_centres
+from ..geometry import point_voxel_indices, target_scale, voxel_centres, voxel_keys
 from ..schema import validate_voxel_masking_step
 from .bev_masking import num_cells_to_mask, require_voxels
 from .sample_rng import STREAM_MASK, sample_rng
@@ -41,11 +41,10 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
     masked = voxel_coords[masked_rows]
 
     idx, inside, grid = point_voxel_indices(points, voxel_size, point_cloud_range)
-    gx, gy = int(grid[0]), int(grid[1])
-    masked_keys = (masked[:, 0] * gy + masked[:, 1]) * gx + masked[:, 2]
+    masked_keys = voxel_keys(masked, grid)
     order = np.argsort(masked_keys, kind="stable")
     sorted_keys = masked_keys[order]
-    point_keys = (idx[:, 2] * gy + idx[:, 1]) * gx + idx[:, 0]
+    point_keys = voxel_keys(idx[:, ::-1], grid)
     slot = np.searchsorted(sorted_keys, point_keys)
     slot_c = np.minimum(slot, max(n_mask - 1, 0))
     hit = inside & (n_mask > 0)

@@ -8,7 +8,7 @@ voxels' columns instead of BEV cells.
 import numpy as np
 
 from ..geometry import (BevCells, cells_per_side, from_target, point_voxel_indices, target_scale, voxel_centres,
-                        voxel_size_of)
+                        voxel_keys, voxel_size_of)
 
 EMPTY, VISIBLE, MASKED = 0, 1, 2
 COLOURS = {
@@ -76,9 +76,7 @@ def _voxel_units(step, batch_dict, index, pcr, vsize):
 def _hidden_points(units, classes, point_idx, grid):
     """Whether each (in-grid) point lies in a masked unit."""
     if "masked_zyx" in units:   # VoxelMAE: a point is hidden when its own voxel is masked
-        def key(zyx):
-            return (zyx[:, 0] * grid[1] + zyx[:, 1]) * grid[0] + zyx[:, 2]
-        return np.isin(key(point_idx[:, ::-1]), key(units["masked_zyx"]))
+        return np.isin(voxel_keys(point_idx[:, ::-1], grid), voxel_keys(units["masked_zyx"], grid))
     stride = units["stride"]
     return classes[point_idx[:, 1] // stride, point_idx[:, 0] // stride] == MASKED
 
