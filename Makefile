@@ -28,24 +28,28 @@ PROBE_FRAMES ?= 64
 PROBE_PRETRAIN_EPOCHS ?= 10
 PROBE_SEEDS ?= 3
 
-# make probe-finetune / probe-ablations: three disjoint sets of generated scenes (other seeds): unlabelled frames
-# for pre-training, labelled ones (one scene each) for the head, held-out ones (one scene each) for the score.
+# The transfer study (docs/transfer_study.md): four disjoint sets of generated scenes (other seeds): unlabelled
+# frames for pre-training, labelled ones (one scene each) for fine-tuning, validation ones that choose, and test ones
+# scored once by probe-finetune. Two fine-tuning schedules: FT_STEPS (short) and FT_STEPS_LONG (converged).
 FT_DATA ?= data/finetune
 FT_RUN ?= output/probe_finetune
 FT_PRETRAIN_FRAMES ?= 256
 FT_LABELLED_FRAMES ?= 33
-FT_HELDOUT_FRAMES ?= 16
-FT_PRETRAIN_EPOCHS ?= 2
+FT_EVAL_FRAMES ?= 16
+FT_PRETRAIN_EPOCHS ?= 4
 FT_POINTS ?= 2,4,8,16,32
 FT_SEEDS ?= 5
 FT_STEPS ?= 24
-FT_ARGS ?= --batch_size 2 --lr 0.002 --steps $(FT_STEPS)
-FT_THREADS ?= 2
-FT_ABLATION_FRAMES ?= 8
+FT_STEPS_LONG ?= 96
+FT_LR ?= --batch_size 2 --lr 0.002
+FT_THREADS ?= 1
+FT_STUDY_FRAMES ?= 8
+FT_TARGETS ?= normalized isotropic isotropic_no_density
 FT_VARIANTS ?= voxel_masking no_token coord_norm coord_abs ratio_0.5 ratio_0.9
 FT_CKPT = $(FT_RUN)/pretrain/$(1)/ckpt/checkpoint_epoch_$(FT_PRETRAIN_EPOCHS).pth
-FT_PROBE = OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/probe.py --data $(FT_DATA)/labelled \
-	--val_data $(FT_DATA)/heldout --finetune --seeds $(FT_SEEDS) $(FT_ARGS)
+# $(call ft_probe,EVAL_SET,STEPS)
+ft_probe = OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/probe.py --data $(FT_DATA)/labelled \
+	--val_data $(FT_DATA)/$(1) --finetune --seeds $(FT_SEEDS) $(FT_LR) --steps $(2)
 
 # OpenPCDet for the bridge's tests: an installed one (`python setup.py develop`) wins; otherwise this source
 # tree (Python sources only: tests/openpcdet_site stubs its compiled ops). In CI (CI=true) it must be there.
@@ -53,7 +57,7 @@ OPENPCDET_SRC ?= ../shared/third_party/OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
-.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-ablations probe-finetune-data clean
+.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data clean
 
 $(VENV)/.installed: setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -122,32 +126,43 @@ probe: $(VENV)/.installed
 
 # Does pre-training help a detector that fine-tunes, and with how few labels? The encoder trains with the probe's
 # head (lr / 10), from the pre-training checkpoint and from random init, at FT_POINTS labelled frames x FT_SEEDS
-# seeds; table, PNG and JSON under FT_RUN. A checkpoint already there is reused (rm -rf $(FT_RUN) to redo).
+# seeds, on both schedules; scored on the test frames only. A checkpoint already there is reused.
 probe-finetune-data: $(VENV)/.installed-viz
 	$(PY) tools/make_demo_data.py --out $(FT_DATA)/pretrain --num_frames $(FT_PRETRAIN_FRAMES) \
 		--frames_per_sequence 4 --seed 2 --no_annos --quiet
 	$(PY) tools/make_demo_data.py --out $(FT_DATA)/labelled --num_frames $(FT_LABELLED_FRAMES) \
 		--frames_per_sequence 1 --seed 0 --quiet
-	$(PY) tools/make_demo_data.py --out $(FT_DATA)/heldout --num_frames $(FT_HELDOUT_FRAMES) \
-		--frames_per_sequence 1 --seed 1 --quiet
+	$(PY) tools/make_demo_data.py --out $(FT_DATA)/validation --num_frames $(FT_EVAL_FRAMES) \
+		--frames_per_sequence 1 --seed 4 --quiet
+	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test --num_frames $(FT_EVAL_FRAMES) \
+		--frames_per_sequence 1 --seed 5 --quiet
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \
-	--output_dir $(FT_RUN)/pretrain/$(1) --epochs $(FT_PRETRAIN_EPOCHS) --ckpt_save_interval $(FT_PRETRAIN_EPOCHS) \
+	--output_dir $(FT_RUN)/pretrain/$(1) --epochs $(FT_PRETRAIN_EPOCHS) --ckpt_save_interval 1 \
 	--workers 1 --fix_random_seed --no_progress --set DATA_CONFIG.DATA_PATH $(FT_DATA)/pretrain
 
 probe-finetune: probe-finetune-data
 	$(call ft_pretrain,full,$(DEMO_CFG))
-	$(FT_PROBE) --cfg_file $(DEMO_CFG) --compare $(call FT_CKPT,full) --train_frames $(FT_POINTS) \
-		--json $(FT_RUN)/sweep.json --plot $(FT_RUN)/sweep.png
+	for steps in $(FT_STEPS) $(FT_STEPS_LONG); do $(call ft_probe,test,$$steps) --cfg_file $(DEMO_CFG) \
+		--compare $(call FT_CKPT,full) --train_frames $(FT_POINTS) --json $(FT_RUN)/sweep_$${steps}.json \
+		--plot $(FT_RUN)/sweep_$${steps}.png || exit 1; done
+
+# The choice of the default target: each candidate of cfgs/demo/targets/ pre-trained like `full`, all fine-tuned at
+# FT_STUDY_FRAMES labelled frames against random init on the validation frames, on both schedules.
+probe-study: probe-finetune-data
+	for v in $(FT_TARGETS); do $(call ft_pretrain,$$v,cfgs/demo/targets/$$v.yaml) || exit 1; done
+	for steps in $(FT_STEPS) $(FT_STEPS_LONG); do $(call ft_probe,validation,$$steps) --cfg_file $(DEMO_CFG) \
+		--random --train_frames $(FT_STUDY_FRAMES) --json $(FT_RUN)/study_$${steps}.json \
+		$(foreach v,$(FT_TARGETS),--variant $(v) cfgs/demo/targets/$(v).yaml $(call FT_CKPT,$(v))) || exit 1; done
 
 # The paper's ablations in small: each variant of cfgs/demo/ablations/ pre-trained like `full` (the demo config),
-# all fine-tuned at FT_ABLATION_FRAMES labelled frames against random init.
+# all fine-tuned at FT_STUDY_FRAMES labelled frames against random init on the validation frames.
 probe-ablations: probe-finetune-data
 	for v in $(FT_VARIANTS); do $(call ft_pretrain,$$v,cfgs/demo/ablations/$$v.yaml) || exit 1; done
 	$(call ft_pretrain,full,$(DEMO_CFG))
-	$(FT_PROBE) --cfg_file $(DEMO_CFG) --random --train_frames $(FT_ABLATION_FRAMES) --json $(FT_RUN)/ablations.json \
-		--variant full $(DEMO_CFG) $(call FT_CKPT,full) \
+	$(call ft_probe,validation,$(FT_STEPS_LONG)) --cfg_file $(DEMO_CFG) --random --train_frames $(FT_STUDY_FRAMES) \
+		--json $(FT_RUN)/ablations.json --variant full $(DEMO_CFG) $(call FT_CKPT,full) \
 		$(foreach v,$(FT_VARIANTS),--variant $(v) cfgs/demo/ablations/$(v).yaml $(call FT_CKPT,$(v)))
 
 clean:

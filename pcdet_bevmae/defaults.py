@@ -6,7 +6,15 @@ Masking step (an entry of DATA_CONFIG.DATA_PROCESSOR, after transform_points_to_
     MASK_RATIO: 0.7               fraction of each sample's non-empty BEV cells that is masked, in (0, 1)
     BEV_STRIDE: 8                 fine voxels per BEV cell side; must equal the encoder's BEV stride (8)
     CELL_SIZE: [0.8, 0.8]         optional; if given it must equal BEV_STRIDE * VOXEL_SIZE[:2]
-    COORD_TARGET: normalized      normalized (offsets / cell size) | absolute (metres)
+    COORD_TARGET: normalized      the Chamfer target of a masked point, its offset (dx, dy, dz) to the cell centre
+                                  (z: the middle of the range's height) divided per axis by
+                                    normalized:  (cell_x, cell_y, range_z)  the paper's and the official code's recipe;
+                                                 squashes height range_z / cell_x times (demo 3.75, Waymo 7.5,
+                                                 nuScenes 13.3) before the nearest-neighbour pairing
+                                    isotropic:   (cell_x, cell_x, cell_x)   one scale on every axis: the pairing sees
+                                                 height as it sees x, y; values of order 1 as in normalized
+                                    absolute:    (1, 1, 1)                  metres; the pairing of isotropic, the loss
+                                                 cell_x^2 times larger (heavier against the density term)
     DENSITY_TARGET: occupied_volume   occupied_volume | official | num_points
 
 Point columns (DATA_CONFIG):
@@ -64,7 +72,8 @@ OPTIMIZATION (besides OpenPCDet's keys):
 The voxel-masking baseline (MODEL.NAME: VoxelMAE, the paper's masking-strategy table) replaces the masking step by
     NAME: voxel_mae_masking
     MASK_RATIO: 0.7               fraction of each sample's non-empty fine voxels that is masked (removed), in (0, 1)
-    COORD_TARGET: normalized      normalized (offsets to the voxel centre / voxel size) | absolute (metres)
+    COORD_TARGET: normalized      offsets to the voxel centre divided per axis by: normalized (voxel_x, voxel_y,
+                                  voxel_z) | isotropic (voxel_x on every axis) | absolute (1: metres)
 and uses
     VFE.NAME: MeanVFE             (or PointTokenVFE with POINT_TOKEN: False; there is no token)
     DECODER.NAME: VoxelMAEDecoder, DECODER.TYPE: sparse_inverse, DECODER.NUM_PRED_POINTS: 5 per masked voxel
@@ -74,7 +83,7 @@ and uses
 ENCODER_STRIDES = {"VoxelBackBone8x": 8, "VoxelResBackBone8x": 8}
 VFE_NAMES = ("MeanVFE", "PointTokenVFE")
 DECODER_TYPES = ("conv3x3", "resblock", "transformer")
-COORD_TARGETS = ("normalized", "absolute")
+COORD_TARGETS = ("normalized", "isotropic", "absolute")
 DENSITY_TARGETS = ("occupied_volume", "official", "num_points")
 MASKING_STEPS = {"BEVMAE": "bev_mae_masking", "VoxelMAE": "voxel_mae_masking"}
 

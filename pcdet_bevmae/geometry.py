@@ -6,8 +6,9 @@ stride, and the target coordinates of masked points and their inverse.
 - A BEV cell is `stride` x `stride` voxels (the encoder's BEV stride, 8 for the stock encoders); the cell grid
   is ceil(grid / stride) per side, the size of the encoder's BEV map (three stride-2 padded convs).
 - Targets are offsets of a point to the centre of its cell (or fine voxel, for VoxelMAE), divided by a per-axis
-  scale: the cell size and the range's height (`normalized`), the voxel size (VoxelMAE `normalized`), or 1
-  (`absolute`, metres). A cell's centre height is the middle of the range.
+  scale (`COORD_TARGETS` in defaults.py): the cell size and the range's height (`normalized`; VoxelMAE: the voxel
+  size), the cell's (voxel's) x size on all three axes (`isotropic`), or 1 (`absolute`, metres). A cell's centre
+  height is the middle of the range.
 """
 from dataclasses import dataclass
 
@@ -108,7 +109,7 @@ class BevCells:
                          np.full(cell_x.shape, self.centre_height)], axis=-1).astype(dtype)
 
     def target_scale(self, coord_target, dtype=np.float32):
-        """Per-axis divisor of a point's offset to its cell centre: cell size and range height, or 1."""
+        """Per-axis divisor of a point's offset to its cell centre (see `target_scale`)."""
         pcr = self.point_cloud_range
         return target_scale(coord_target, [self.cell_size[0], self.cell_size[1], pcr[5] - pcr[2]], dtype)
 
@@ -122,10 +123,14 @@ def voxel_centres(voxel_zyx, voxel_size, point_cloud_range, dtype=np.float64):
 
 
 def target_scale(coord_target, normalized_scale, dtype=np.float32):
-    """Ones for COORD_TARGET absolute (metres), else `normalized_scale` (the schema checks the name)."""
+    """[3] divisors of (dx, dy, dz) for a COORD_TARGET (the schema checks the name): `normalized_scale` as given
+    (normalized), its x entry on every axis (isotropic), or ones (absolute, metres)."""
     if coord_target == "absolute":
         return np.ones(3, dtype=dtype)
-    return np.asarray(normalized_scale, dtype=dtype)
+    scale = np.asarray(normalized_scale, dtype=dtype)
+    if coord_target == "isotropic":
+        return np.full(3, scale[0], dtype=dtype)
+    return scale
 
 
 def to_target(points_xyz, centres, scale):

@@ -557,7 +557,7 @@ def hand_voxel_frame(seed, k=12):
     return points_in_voxels(rng, voxels, per_voxel=(1, 9))
 
 
-@pytest.mark.parametrize("coord_target", ["normalized", "absolute"])
+@pytest.mark.parametrize("coord_target", ["normalized", "isotropic", "absolute"])
 def test_voxel_masking_step_by_brute_force(coord_target, processor_for, process):
     cfg = tiny_voxel_cfg(ratio=0.7, coord_target=coord_target)
     points = hand_voxel_frame(31)
@@ -576,7 +576,7 @@ def test_voxel_masking_step_by_brute_force(coord_target, processor_for, process)
         assert n == min(len(groups[(ix, iy, iz)]), 5)
         stored = {tuple(np.round(p[:3].astype(np.float64), 4)) for p in out["voxels"][row, :n]}
         assert stored <= {tuple(np.round(p, 4)) for p in groups[(ix, iy, iz)]}
-    scale = VOXEL if coord_target == "normalized" else np.ones(3)
+    scale = {"normalized": np.array(VOXEL), "isotropic": np.full(3, VOXEL[0]), "absolute": np.ones(3)}[coord_target]
     assert out["voxel_mask_points"].dtype == np.float32 and out["voxel_mask_point_voxel"].dtype == np.int32
     for m, (iz, iy, ix) in enumerate(masked):        # every point of a masked voxel, even beyond the cap
         centre = np.array(TINY_RANGE[:3]) + (np.array([ix, iy, iz]) + 0.5) * VOXEL

@@ -43,6 +43,7 @@ def test_cell_centres_and_targets_by_hand():
     # cell row y=1, column x=2: x in [1.6, 2.4), y in [-2.4, -1.6); centre height the middle of [-2, 4]
     np.testing.assert_allclose(cells.centres([1], [2]), [[2.0, -2.0, 1.0]], rtol=1e-6)
     np.testing.assert_allclose(cells.target_scale("normalized"), [0.8, 0.8, 6.0], rtol=1e-6)
+    np.testing.assert_allclose(cells.target_scale("isotropic"), [0.8, 0.8, 0.8], rtol=1e-6)
     assert cells.target_scale("absolute").tolist() == [1.0, 1.0, 1.0]
 
     point = np.array([[2.3, -1.7, 3.4]])
@@ -50,12 +51,18 @@ def test_cell_centres_and_targets_by_hand():
     np.testing.assert_allclose(target, [[0.3 / 0.8, 0.3 / 0.8, 2.4 / 6.0]], rtol=1e-5)
     np.testing.assert_allclose(from_target(target, cells.centres([1], [2]), cells.target_scale("normalized")),
                                point, rtol=1e-6)
+    # the same point under each target: (0.3, 0.3, 2.4) m from the centre (2.0, -2.0, 1.0)
+    for name, expected in (("normalized", [0.3 / 0.8, 0.3 / 0.8, 2.4 / 6.0]),
+                           ("isotropic", [0.3 / 0.8, 0.3 / 0.8, 2.4 / 0.8]), ("absolute", [0.3, 0.3, 2.4])):
+        got = to_target(point, cells.centres([1], [2]), cells.target_scale(name))
+        np.testing.assert_allclose(got, [expected], rtol=1e-5, err_msg=name)
 
 
 def test_voxel_centres_and_voxel_targets_by_hand():
     centres = voxel_centres([[13, 32, 0]], VOXEL, RANGE)      # (z, y, x)
     np.testing.assert_allclose(centres, [[0.05, 0.05, -2.0 + 13.5 * 0.15]], rtol=1e-9)
     np.testing.assert_allclose(target_scale("normalized", VOXEL, np.float64), VOXEL)
+    np.testing.assert_allclose(target_scale("isotropic", VOXEL, np.float64), [VOXEL[0]] * 3)
 
 
 def test_voxel_keys_number_each_voxel_once():

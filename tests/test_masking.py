@@ -254,7 +254,7 @@ def sorted_rows(a):
     return a[np.lexsort(a.T[::-1])]
 
 
-@pytest.mark.parametrize("coord_target", ["normalized", "absolute"])
+@pytest.mark.parametrize("coord_target", ["normalized", "isotropic", "absolute"])
 @pytest.mark.parametrize("density_target", ["occupied_volume", "official", "num_points"])
 def test_targets_on_a_hand_made_frame(coord_target, density_target, tiny_cfg, processor_for, process):
     processor = processor_for(tiny_cfg(ratio=0.5, coord_target=coord_target, density_target=density_target))
@@ -268,6 +268,8 @@ def test_targets_on_a_hand_made_frame(coord_target, density_target, tiny_cfg, pr
         cx, cy, pts, occupied, capped = HAND[cell]
         if coord_target == "normalized":
             want = [((x - cx) / 0.8, (y - cy) / 0.8, (z - 1.0) / 6.0) for x, y, z in pts]
+        elif coord_target == "isotropic":
+            want = [((x - cx) / 0.8, (y - cy) / 0.8, (z - 1.0) / 0.8) for x, y, z in pts]
         else:
             want = [(x - cx, y - cy, z - 1.0) for x, y, z in pts]
         np.testing.assert_allclose(sorted_rows(out["bev_mask_points"]), sorted_rows(want), atol=2e-6)

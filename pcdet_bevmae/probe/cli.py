@@ -143,10 +143,10 @@ def finetune_main(args, cfg, seeds):
         if args.val_data:
             args.val_data = str(resolve_data(args, cfg, args.val_data))
         data_path = resolve_data(args, cfg)
-        if args.variant:
+        if args.variant or args.random:
             if args.compare or args.ckpt:
                 raise SystemExit("--variant takes the checkpoints itself: use it with --random")
-            variants = [(name, cfg_file, ckpt) for name, cfg_file, ckpt in args.variant]
+            variants = [(name, cfg_file, ckpt) for name, cfg_file, ckpt in args.variant or []]
 
             def variant_cfg(cfg_file):
                 return load_cfg(argparse.Namespace(cfg_file=cfg_file, set_cfgs=args.set_cfgs))

@@ -223,6 +223,7 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     n = max(1, min(5, len(losses) // 5))
     result["loss_first"] = float(np.mean(losses[:n]))
     result["loss_last"] = float(np.mean(losses[-n:]))
+    result["losses"] = losses
     result["train_seconds"] = train_seconds
     result["seconds"] = time.time() - start
     return result

@@ -91,6 +91,7 @@ def _record(result, init, label=None):
            "ap": {name: {str(t): v for t, v in aps.items()} for name, aps in result["ap"].items()},
            "mean": {str(t): v for t, v in result["mean"].items()},
            "loss_first": result["loss_first"], "loss_last": result["loss_last"],
+           "loss_curve": [round(v, 4) for v in result.get("losses", [])],
            "seconds": round(result["seconds"], 2), "train_frame_ids": result["train_frame_ids"]}
     if label is not None:
         out["variant"] = label

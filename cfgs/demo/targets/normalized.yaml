@@ -1,0 +1,43 @@
+# A candidate reconstruction target of the transfer study (docs/transfer_study.md): the demo config with
+# only the masking step's COORD_TARGET and the loss weights restated. OpenPCDet's cfg_from_yaml_file follows
+# one _BASE_CONFIG_ level, so DATA_CONFIG names the dataset config again (lists replace wholesale).
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
+# The paper's target: offsets / (cell_x, cell_y, range height), plus density (the paper's recipe).
+
+DATA_CONFIG:
+    _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml
+    DATA_PATH: 'data/demo'
+    POINT_CLOUD_RANGE: [-25.6, -25.6, -2, 25.6, 25.6, 4]
+    SAMPLED_INTERVAL: {
+        'train': 1,
+        'test': 1
+    }
+    DATA_PROCESSOR:
+        - NAME: mask_points_and_boxes_outside_range
+          REMOVE_OUTSIDE_BOXES: True
+
+        - NAME: shuffle_points
+          SHUFFLE_ENABLED: {
+            'train': True,
+            'test': True
+          }
+
+        - NAME: transform_points_to_voxels
+          VOXEL_SIZE: [0.2, 0.2, 0.15]
+          MAX_POINTS_PER_VOXEL: 5
+          MAX_NUMBER_OF_VOXELS: {
+            'train': 40000,
+            'test': 40000
+          }
+
+        - NAME: bev_mae_masking
+          MASK_RATIO: 0.7
+          BEV_STRIDE: 8
+          CELL_SIZE: [1.6, 1.6]
+          COORD_TARGET: normalized
+          DENSITY_TARGET: occupied_volume
+
+MODEL:
+    LOSS:
+        W_COORD: 1.0
+        W_DENSITY: 1.0
