@@ -107,9 +107,9 @@ def test_pictures_at_every_interval_and_the_same_weights_as_without(tmp_path, sc
     images = image_events(tmp_path / "on" / "tb")
     assert [(step, tag) for step, tag, _ in images] == [(3, TB_TAG), (6, TB_TAG)]   # of 8 iterations
     for _, _, image in images:
-        assert (image.width, image.height) == (800, 800)
+        assert (image.width, image.height) == (800, 1120)      # the BEV, the side view below it
         pixels = imread(io.BytesIO(image.encoded_image_string))[..., :3]
-        assert pixels.shape == (800, 800, 3)
+        assert pixels.shape == (1120, 800, 3)
         colours = {tuple(np.round(c * 255).astype(int)) for c in pixels.reshape(-1, 3)}
         for name in ("masked", "visible", "true_points", "pred_points"):
             assert tuple(int(round(255 * v)) for v in to_rgb(COLOURS[name])) in colours, name
@@ -188,7 +188,7 @@ def test_a_picture_draws_nothing_random_and_leaves_the_model_as_it_was(scans_dir
     tb_log = RecordingLog()
     assert picture.write(tb_log, 1) and not caught.messages
     (tag, image, step), = [args[:3] for args in tb_log.images]
-    assert tag == TB_TAG and step == 1 and image.shape == (120, 120, 3) and image.dtype == np.uint8
+    assert tag == TB_TAG and step == 1 and image.shape == (168, 120, 3) and image.dtype == np.uint8
     assert model.training
     assert torch.equal(torch.get_rng_state(), rng[0]) and random.getstate() == rng[2]
     np_state = np.random.get_state()

@@ -111,14 +111,51 @@ def test_the_figure_plots_the_hand_made_frame(bev_cfg, tmp_path):
     png = save_png(fig, tmp_path / "bev.png")
     assert not list(tmp_path.glob("*.tmp"))
     pixels = imread(png)[..., :3]
-    assert pixels.shape == (200, 200, 3)            # 4 inches x 50 dpi
+    assert pixels.shape == (280, 200, 3)            # 4 inches x 50 dpi wide, the side view below: 1.4 x as tall
     fig.canvas.draw()
     # probes at least 0.2 m from every point and cell edge, away from the legend (upper right)
     for (x, y), name in (((3.8, 1.85), "masked"), ((0.6, 0.6), "visible"), ((2.8, 2.8), "empty"),
-                         ((1.45, 4.15), "masked")):
+                         ((0.9, 4.1), "masked")):
         col, row = ax.transData.transform((x, y))
-        got = pixels[int(200 - row), int(col)]
+        got = pixels[int(280 - row), int(col)]
         np.testing.assert_allclose(got, to_rgb(COLOURS[name]), atol=1 / 255, err_msg=f"{name} at {(x, y)}")
+
+
+def test_the_side_view_shows_height_of_the_strip_with_most_masked_points(bev_cfg):
+    """A second true point in masked cell (5, 1) makes its row the strip: y in [4.0, 4.8); z against x of its
+    true points (e, and the added one) and of that cell's predictions, worked out by hand from the offsets."""
+    batch, _ = hand_made_batch()
+    added = (0.9, 4.3, -1.5)          # in cell (5, 1): centre (1.2, 4.4, 1.0)
+    batch["bev_mask_points"] = np.concatenate([batch["bev_mask_points"], np.array(
+        [[(added[0] - 1.2) / CELL, (added[1] - 4.4) / CELL, (added[2] - 1.0) / Z_EXTENT]], dtype=np.float32)])
+    batch["bev_mask_point_cell"] = np.append(batch["bev_mask_point_cell"], 2)
+    layers = bev_layers(bev_cfg, batch, index=1)
+    side = layers["side"]
+    assert side["y"] == pytest.approx((4.0, 4.8))
+    np.testing.assert_allclose(sorted_rows(side["true"]), sorted_rows([(1.1, 2.0), (0.9, -1.5)]), atol=1e-5)
+    # predictions of cell (5, 1): (-0.5, -0.5, 0.3) and (0.25, 0, -0.2) times (0.8, 0.8, 6) from the centre
+    np.testing.assert_allclose(sorted_rows(side["pred"]), sorted_rows([(0.8, 2.8), (1.4, -0.2)]), atol=1e-5)
+    assert len(side["visible"]) == 0
+    fig = draw_bev(layers, inches=4, dpi=50)
+    side_ax = fig.axes[1]
+    assert side_ax.get_xlabel() == "x [m]" and side_ax.get_ylabel() == "z [m]"
+    assert side_ax.get_ylim() == pytest.approx((-2.0, 4.0))
+    scatters = {c.get_gid(): np.asarray(c.get_offsets()) for c in side_ax.collections}
+    np.testing.assert_allclose(sorted_rows(scatters["side_pred"]), sorted_rows(side["pred"]))
+
+
+def test_the_side_view_keeps_height_under_isotropic_targets():
+    """Isotropic targets divide dz by the cell's x size (0.8), not the range height: the same metric z back."""
+    cfg = validate_config(make_tiny_cfg(ratio=0.5, coord_target="isotropic"))
+    batch, _ = hand_made_batch()
+    b, e = (3.3, 1.7, 0.5), (1.1, 4.5, 2.0)
+    batch["bev_mask_points"] = np.array([[0, 0, 0], [0, 0, 0], [(b[0] - 3.6) / CELL, (b[1] - 2.0) / CELL,
+                                         (b[2] - 1.0) / CELL], [(e[0] - 1.2) / CELL, (e[1] - 4.4) / CELL,
+                                         (e[2] - 1.0) / CELL]], dtype=np.float32)
+    layers = bev_layers(cfg, batch, index=1)
+    np.testing.assert_allclose(layers["side"]["true"], [(3.3, 0.5)], atol=1e-5)   # tie: the lower row, cell (2, 4)
+    # predictions (0, 0, 0) and (0.5, 0.5, 0) of cell (2, 4) sit at the centre's height, 1.0 m
+    np.testing.assert_allclose(sorted_rows(layers["side"]["pred"]), [(3.6, 1.0), (4.0, 1.0)], atol=1e-5)
 
 
 def cells_of(xy):
@@ -210,11 +247,11 @@ def test_visualize_cli_writes_a_png(variant, tmp_path, one_thread):
                            "--inches", "5", "--dpi", "60"], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     pixels = imread(out)[..., :3]
-    assert pixels.shape == (300, 300, 3)
+    assert pixels.shape == (420, 300, 3)        # 5 x 60 px wide; the side view below makes it 1.4 x as tall
     colours = {tuple(np.round(c * 255).astype(int)) for c in pixels.reshape(-1, 3)}
     for name in ("masked", "visible", "empty"):
         assert tuple(int(round(255 * v)) for v in to_rgb(COLOURS[name])) in colours, name
-    assert f"{out}: 300 x 300 px" in proc.stdout
+    assert f"{out}: 300 x 420 px" in proc.stdout
     if variant == "bev":   # 20 occupied cells, half masked; 20 predictions per masked cell
         assert "10 masked and 10 visible cells" in proc.stdout and "200 predicted" in proc.stdout
     else:

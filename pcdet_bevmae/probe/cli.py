@@ -44,6 +44,9 @@ def build_parser():
     parser.add_argument("--classes", default=None, help="comma-separated classes to probe (default CLASS_NAMES)")
     parser.add_argument("--cache_dir", default=None, help="keep BEV features as .npy here (default: in memory)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
+    parser.add_argument("--diagnose", action="store_true",
+                        help="with --ckpt: BatchNorm statistics of masked and unmasked labelled frames against the "
+                             "checkpoint's, and the feature scale per class (pcdet_bevmae/probe/diagnose.py)")
     tune = parser.add_argument_group("fine-tuning (--finetune; see pcdet_bevmae/probe/finetune.py)")
     tune.add_argument("--finetune", action="store_true",
                       help="train the encoder with the head (default: frozen encoder, cached features)")
@@ -78,6 +81,8 @@ def main(argv=None):
         raise SystemExit("--seeds and --epochs must be positive")
     cfg = load_cfg(args)
     seeds = list(range(args.seed, args.seed + args.seeds))
+    if args.diagnose:
+        return diagnose_main(args, cfg)
     if args.finetune or args.variant:
         return finetune_main(args, cfg, seeds)
     if args.train_frames is not None:
@@ -130,6 +135,23 @@ def main(argv=None):
         log(f"probe_map_difference={mean_and_std(final['difference']['probe_map'])[0]:+.4f}")
     log(f"probe_map={mean_and_std(rows[0][1]['probe_map'])[0]:.4f}")
     return {label: results for label, results in runs}
+
+
+def diagnose_main(args, cfg):
+    from .diagnose import diagnose
+
+    if not args.ckpt:
+        raise SystemExit("--diagnose reports on one checkpoint: give --ckpt CKPT")
+    try:
+        args.train_frames = None if args.train_frames is None else int(args.train_frames)
+        setup = ProbeSetup(cfg, resolve_data(args, cfg), args)
+        text, report = diagnose(cfg, setup, args.ckpt)
+    except (ProbeError, CheckpointError, FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"probe: {err}")
+    log(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return report
 
 
 def finetune_main(args, cfg, seeds):

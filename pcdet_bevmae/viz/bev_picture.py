@@ -11,6 +11,8 @@ from ..geometry import (BevCells, cells_per_side, from_target, point_voxel_indic
                         voxel_keys, voxel_size_of)
 
 EMPTY, VISIBLE, MASKED = 0, 1, 2
+SIDE_VOXEL_ROWS = 8     # VoxelMAE's side view: a strip of 8 voxel rows (one BEV cell of the stock encoders)
+SIDE_HEIGHT = 0.4       # the side view's height, as a fraction of the picture's width
 COLOURS = {
     "empty": "#ffffff",
     "visible": "#d7d7d7",
@@ -82,7 +84,8 @@ def _hidden_points(units, classes, point_idx, grid):
 
 
 def _true_and_predicted(units, batch_dict):
-    """Metric (x, y) of the sample's target points and, when the batch holds predictions, the predicted ones."""
+    """Metric (x, y, z) of the sample's target points and, when the batch holds predictions, of the predicted
+    ones, each with the index of its masked unit (0..M-1 in the sample's order)."""
     target_key, row_key, pred_key = units["keys"]
     mine, centres, scale = units["mine"], units["centres"], units["scale"]
     # target rows are numbered over the whole batch: renumber to this sample's masked units
@@ -90,12 +93,14 @@ def _true_and_predicted(units, batch_dict):
     rows = _numpy(batch_dict[row_key]).astype(np.int64)
     own = (rows >= first_row) & (rows < first_row + len(centres))
     targets = _numpy(batch_dict[target_key])[own].astype(np.float64)
-    true_points = from_target(targets, centres[rows[own] - first_row], scale)[:, :2]
-    pred_points = np.zeros((0, 2))
+    true_unit = rows[own] - first_row
+    true_xyz = from_target(targets, centres[true_unit], scale)
+    pred_xyz, pred_unit = np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     if pred_key in batch_dict:
         pred = _numpy(batch_dict[pred_key])[mine].astype(np.float64)
-        pred_points = from_target(pred, centres[:, None, :], scale).reshape(-1, 3)[:, :2]
-    return true_points, pred_points
+        pred_xyz = from_target(pred, centres[:, None, :], scale).reshape(-1, 3)
+        pred_unit = np.repeat(np.arange(len(centres)), pred.shape[1])
+    return true_xyz, true_unit, pred_xyz, pred_unit
 
 
 def bev_layers(cfg, batch_dict, index=0):
@@ -122,11 +127,33 @@ def bev_layers(cfg, batch_dict, index=0):
     classes[visible_coords[:, 1] // stride, visible_coords[:, 2] // stride] = VISIBLE
     classes[units["masked_yx"][:, 0], units["masked_yx"][:, 1]] = MASKED
     hidden = _hidden_points(units, classes, point_idx[inside], grid)
-    visible_points = points[inside][~hidden][:, :2].astype(np.float64)
-    true_points, pred_points = _true_and_predicted(units, batch_dict)
-    return {"range": (pcr[0], pcr[1], pcr[3], pcr[4]), "unit": tuple(vsize[:2] * stride), "classes": classes,
-            "visible_points": visible_points, "true_points": true_points, "pred_points": pred_points,
-            "units": units["units"]}
+    visible_xyz = points[inside][~hidden][:, :3].astype(np.float64)
+    true_xyz, true_unit, pred_xyz, pred_unit = _true_and_predicted(units, batch_dict)
+    layers = {"range": (pcr[0], pcr[1], pcr[3], pcr[4]), "z_range": (pcr[2], pcr[5]),
+              "unit": tuple(vsize[:2] * stride), "classes": classes, "visible_points": visible_xyz[:, :2],
+              "true_points": true_xyz[:, :2], "pred_points": pred_xyz[:, :2], "units": units["units"]}
+    layers["side"] = side_strip(layers, units["masked_yx"], visible_xyz, true_xyz, true_unit, pred_xyz, pred_unit,
+                                rows=1 if stride > 1 else SIDE_VOXEL_ROWS)
+    return layers
+
+
+def side_strip(layers, masked_yx, visible_xyz, true_xyz, true_unit, pred_xyz, pred_unit, rows=1):
+    """The side view: (x, z) of the points in one strip of `rows` unit rows along x, the strip whose masked units
+    hold the most true points (the lowest such row on ties). True and predicted points of the strip's masked
+    units; visible points whose y falls in the strip. `y` is the strip's (y0, y1) in metres (None: nothing
+    masked)."""
+    empty = np.zeros((0, 2))
+    band = masked_yx[:, 0] // rows if len(masked_yx) else np.zeros(0, dtype=np.int64)
+    if len(true_unit) == 0:
+        return {"y": None, "visible": empty, "true": empty, "pred": empty}
+    counts = np.bincount(band[true_unit])
+    chosen = int(np.argmax(counts))
+    dy = layers["unit"][1]
+    y0 = layers["range"][1] + chosen * rows * dy
+    in_band = band == chosen
+    visible = visible_xyz[(visible_xyz[:, 1] >= y0) & (visible_xyz[:, 1] < y0 + rows * dy)]
+    return {"y": (y0, y0 + rows * dy), "visible": visible[:, [0, 2]], "true": true_xyz[in_band[true_unit]][:, [0, 2]],
+            "pred": pred_xyz[in_band[pred_unit]][:, [0, 2]] if len(pred_unit) else empty}
 
 
 def draw_bev(layers, title=None, inches=8.0, dpi=120):
@@ -134,9 +161,9 @@ def draw_bev(layers, title=None, inches=8.0, dpi=120):
     matplotlib, Figure, FigureCanvasAgg, Patch = require_matplotlib()
     from matplotlib.colors import BoundaryNorm, ListedColormap
 
-    fig = Figure(figsize=(inches, inches), dpi=dpi)
+    fig = Figure(figsize=(inches, inches * (1 + SIDE_HEIGHT)), dpi=dpi)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
+    ax, side_ax = fig.subplots(2, 1, gridspec_kw={"height_ratios": [1, SIDE_HEIGHT]})
     x0, y0, x1, y1 = layers["range"]
     classes = layers["classes"]
     ny, nx = classes.shape
@@ -166,8 +193,28 @@ def draw_bev(layers, title=None, inches=8.0, dpi=120):
     ax.set_ylabel("y [m]")
     if title:
         ax.set_title(title, fontsize=10)
+    _draw_side(side_ax, layers, ax)
     fig.tight_layout()
     return fig
+
+
+def _draw_side(side_ax, layers, bev_ax):
+    """z against x for the side strip (`side_strip`), the strip outlined on the BEV axes."""
+    side = layers["side"]
+    x0, _, x1, _ = layers["range"]
+    z0, z1 = layers["z_range"]
+    if side["y"] is not None:
+        bev_ax.axhspan(side["y"][0], side["y"][1], fill=False, edgecolor="#333333", lw=0.8, ls="--", zorder=2)
+    for key, colour, size in (("visible", "visible_points", 1.5), ("true", "true_points", 3.0),
+                              ("pred", "pred_points", 3.0)):
+        xz = np.asarray(side[key]).reshape(-1, 2)
+        side_ax.scatter(xz[:, 0], xz[:, 1], s=size, c=COLOURS[colour], linewidths=0, gid="side_" + key)
+    side_ax.set_xlim(x0, x1)
+    side_ax.set_ylim(z0, z1)
+    side_ax.set_xlabel("x [m]")
+    side_ax.set_ylabel("z [m]")
+    where = "nothing masked" if side["y"] is None else f"y in [{side['y'][0]:.1f}, {side['y'][1]:.1f}) m"
+    side_ax.set_title(f"side view of the dashed strip ({where}): z against x, height stretched", fontsize=8)
 
 
 def figure_rgb(fig):

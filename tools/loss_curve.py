@@ -1,0 +1,70 @@
+"""The loss curve of a pre-training run, from its TensorBoard event files (no tensorboard needed).
+
+    python tools/loss_curve.py OUTPUT_DIR [OUTPUT_DIR ...] [--tag train/loss] [--windows 10] [--plot curve.png]
+
+Prints, per run, the mean of the tag over `--windows` equal runs of consecutive iterations (first and last
+iteration of each), and the last window's mean against the one before it (a curve that has flattened changes
+little there).
+"""
+import argparse
+import sys
+from pathlib import Path
+
+try:
+    import pcdet_bevmae  # noqa: F401
+except ImportError:  # run from a checkout without `pip install -e .`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None):
+    from pcdet_bevmae.viz.loss_curve import EventFileError, read_scalars, window_means
+
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", help="output directories of tools/train.py (their tensorboard/ folder)")
+    parser.add_argument("--tag", default="train/loss")
+    parser.add_argument("--windows", type=int, default=10)
+    parser.add_argument("--plot", default=None, help="also draw the curves (per-iteration and window means) here")
+    args = parser.parse_args(argv)
+    if args.windows < 2:
+        parser.error("--windows must be at least 2")
+    curves = {}
+    for run in args.runs:
+        try:
+            steps, values = read_scalars(run, args.tag)
+        except (FileNotFoundError, EventFileError) as err:
+            raise SystemExit(f"tools/loss_curve.py: {err}")
+        if len(values) < args.windows:
+            raise SystemExit(f"tools/loss_curve.py: {run}: {len(values)} values of {args.tag}, fewer than --windows")
+        windows = window_means(steps, values, args.windows)
+        curves[run] = (steps, values, windows)
+        print(f"{run}: {args.tag}, {len(values)} iterations")
+        print("  " + "  ".join(f"{a}-{b}: {m:.4f}" for a, b, m in windows))
+        print(f"  last window / the one before: {windows[-1][2] / windows[-2][2]:.3f}")
+    if args.plot:
+        _plot(curves, args.tag, args.plot)
+        print(f"wrote {args.plot}")
+
+
+def _plot(curves, tag, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for run, (steps, values, windows) in curves.items():
+        line, = ax.plot(steps, values, lw=0.5, alpha=0.35)
+        ax.plot([(a + b) / 2 for a, b, _ in windows], [m for _, _, m in windows], "o-", color=line.get_color(),
+                label=Path(run).name)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(tag)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
