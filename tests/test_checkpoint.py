@@ -44,7 +44,9 @@ def write(tmp_path, name, epoch, it, seed=0):
 def test_round_trip_weights_only(tmp_path):
     model, opt = trained()
     state = checkpoint_state(nn.DataParallel(model), opt, epoch=np.int64(3), it=np.int64(120))
-    assert set(state) == {"epoch", "it", "model_state", "optimizer_state", "version"}
+    assert set(state) == {"epoch", "it", "model_state", "optimizer_state", "version", "config", "used_feature_list",
+                          "encoder_class", "package_version"}
+    assert state["config"] is None and state["used_feature_list"] is None and state["encoder_class"] is None
     path = tmp_path / "checkpoint_epoch_3.pth"
     save_checkpoint(state, path)
 
@@ -201,3 +203,30 @@ def test_checkpoint_state_rejects_unpicklable_values():
     plain = ckpt._plain({"a": (np.float32(0.5), [np.int64(2)])}, "x")
     assert plain == {"a": (0.5, [2])}
     assert type(plain["a"][0]) is float and type(plain["a"][1][0]) is int
+
+
+def test_checkpoint_carries_the_resolved_config_as_plain_values(tmp_path):
+    """An EasyDict config with numpy values and a Path goes in as plain dicts / lists / str; weights_only reads it."""
+    from pathlib import Path
+
+    from easydict import EasyDict
+
+    cfg = EasyDict({"ROOT_DIR": Path("/some/where"), "CLASS_NAMES": ("car",),
+                    "DATA_CONFIG": {"VOXEL": np.array([0.1, 0.2]), "N": np.int64(7),
+                                    "POINT_FEATURE_ENCODING": {"used_feature_list": ["x", "y", "z", "intensity"]}},
+                    "MODEL": {"BACKBONE_3D": {"NAME": "VoxelBackBone8x"}}})
+    model, opt = trained()
+    model.backbone_3d = nn.Identity()  # the encoder class is read from the model first
+    path = tmp_path / "c.pth"
+    save_checkpoint(checkpoint_state(model, opt, 1, 2, cfg=cfg), path)
+    raw = torch.load(path, map_location="cpu", weights_only=True)
+    assert raw["config"] == {"ROOT_DIR": "/some/where", "CLASS_NAMES": ["car"],
+                             "DATA_CONFIG": {"VOXEL": [0.1, 0.2], "N": 7,
+                                             "POINT_FEATURE_ENCODING": {"used_feature_list": ["x", "y", "z",
+                                                                                              "intensity"]}},
+                             "MODEL": {"BACKBONE_3D": {"NAME": "VoxelBackBone8x"}}}
+    assert type(raw["config"]) is dict and type(raw["config"]["DATA_CONFIG"]["N"]) is int
+    assert raw["used_feature_list"] == ["x", "y", "z", "intensity"]
+    assert raw["encoder_class"] == "Identity" and raw["package_version"] == pcdet_bevmae.__version__
+    del model.backbone_3d
+    assert checkpoint_state(model, cfg=cfg)["encoder_class"] == "VoxelBackBone8x"  # else the config's name

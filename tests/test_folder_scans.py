@@ -142,7 +142,7 @@ def test_four_column_folder_trains_a_four_channel_encoder_with_columns(tmp_path)
     assert tuple(state["model_state"]["backbone_3d.conv_input.0.weight"].shape) == (16, 3, 3, 3, 4)
     assert tuple(state["model_state"]["vfe.bevmae_token.weight"].shape)[-1] == 4
 
-    # check_transfer against a 5-feature detector names the first layer, the features (from the run's log) and
+    # check_transfer against a 5-feature detector names the first layer, the features (stored in the checkpoint) and
     # the export that fits it
     from pcdet_bevmae.transfer import check_transfer
 

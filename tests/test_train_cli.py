@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import pcdet_bevmae
 from pcdet_bevmae.demo import write_waymo_processed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,7 +51,14 @@ def test_training_writes_openpcdet_checkpoints_and_resumes(tmp_path, waymo_root)
     ckpts = sorted(p.name for p in (out / "ckpt").glob("*.pth"))
     assert ckpts == ["checkpoint_epoch_2.pth", "checkpoint_epoch_3.pth"]  # at most 2 kept
     state = load(out / "ckpt" / "checkpoint_epoch_3.pth")
-    assert set(state) == {"epoch", "it", "model_state", "optimizer_state", "version"}
+    assert set(state) == {"epoch", "it", "model_state", "optimizer_state", "version", "config", "used_feature_list",
+                          "encoder_class", "package_version"}
+    # what made it: the resolved config (with --set applied) as a plain dict, its features, the encoder
+    assert type(state["config"]) is dict and type(state["config"]["DATA_CONFIG"]) is dict
+    assert state["config"]["DATA_CONFIG"]["POINT_CLOUD_RANGE"] == [-12.8, -12.8, -2, 12.8, 12.8, 4]
+    assert state["config"]["DATA_CONFIG"]["DATA_PATH"] == str(waymo_root)
+    assert state["used_feature_list"] == ["x", "y", "z", "intensity", "elongation"]
+    assert state["encoder_class"] == "VoxelResBackBone8x" and state["package_version"] == pcdet_bevmae.__version__
     assert state["epoch"] == 3 and isinstance(state["it"], int) and state["it"] > 0
     assert all(t.device.type == "cpu" for t in state["model_state"].values())
     keys = state["model_state"].keys()

@@ -297,8 +297,9 @@ def test_export_backbone_only(ckpts, tmp_path):
     lines = []
     export_backbone(ckpts["res"], out, feature_list=WAYMO_FEATURES, out=lines.append)
     state = torch.load(out, map_location="cpu", weights_only=True)
-    assert set(state) == {"model_state", "version", "used_feature_list"}
+    assert set(state) == {"model_state", "version", "used_feature_list", "config", "encoder_class", "package_version"}
     assert state["version"].startswith("pcdet_bevmae+") and state["used_feature_list"] == WAYMO_FEATURES
+    assert state["encoder_class"] == "VoxelResBackBone8x" and state["config"] is None
     source = ckpts["res_model"].state_dict()
     assert list(state["model_state"]) == [k for k in source if k.startswith("backbone_3d.")]
     assert all(torch.equal(v, source[k]) for k, v in state["model_state"].items())
@@ -330,19 +331,49 @@ def test_export_keep_features_slices_first_layer_by_name(ckpts, tmp_path):
     assert torch.equal(torch.load(swap, weights_only=True)["model_state"][FIRST_LAYER_KEY], before[..., [0, 1, 2, 4]])
 
 
-def test_export_reads_features_from_the_run_folder(ckpts, tmp_path):
+def test_export_reads_features_stored_in_the_checkpoint_and_not_the_run_folder(tmp_path):
+    """A checkpoint written with its config carries its (4-feature) list; the run folder's 5-feature config copy
+    and log lines naming other features are not read."""
+    cfg = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
+    cfg.DATA_CONFIG.DATASET = "FolderDataset"
+    cfg.DATA_CONFIG.COLUMNS = "x,y,z,intensity"
+    validate_config(cfg)
+    model = build_network(cfg.MODEL, num_class=3, dataset=FakeDataset(cfg))
     run = tmp_path / "run"
     (run / "ckpt").mkdir(parents=True)
     (run / "bevmae_pretrain.yaml").write_text((REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml").read_text())
-    ckpt = run / "ckpt" / "checkpoint_epoch_3.pth"
-    ckpt.write_bytes(Path(ckpts["res"]).read_bytes())
+    (run / "train_20261201-120000.log").write_text("INFO  cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list: "
+                                                   "['x', 'y', 'z', 'timestamp']\n")
+    ckpt = run / "ckpt" / "checkpoint_epoch_1.pth"
+    save_checkpoint(checkpoint_state(model, epoch=1, it=1, cfg=cfg), ckpt)
     lines = []
-    export_backbone(ckpt, tmp_path / "o.pth", keep_features=["x", "y", "z"], out=lines.append)
-    assert "the run's config copy" in "\n".join(lines)
+    state = export_backbone(ckpt, tmp_path / "o.pth", keep_features=["x", "y", "intensity", "z"], out=lines.append)
+    assert "pre-training features (from the checkpoint): ['x', 'y', 'z', 'intensity']" in "\n".join(lines)
+    assert state["config"]["DATA_CONFIG"]["COLUMNS"] == ["x", "y", "z", "intensity"]
+    assert torch.equal(state["model_state"][FIRST_LAYER_KEY], model.state_dict()[FIRST_LAYER_KEY])
+
+
+def test_export_of_an_old_checkpoint_guesses_the_features_and_says_so(ckpts, tmp_path):
+    """A checkpoint with no stored feature list (as written before, or by OpenPCDet): the stock list of its first
+    layer's width, with a note; a width no stock list has is refused with the flag to pass."""
+    raw = torch.load(ckpts["res"], weights_only=True)
+    old = {k: raw[k] for k in ("epoch", "it", "model_state", "optimizer_state", "version")}
+    save_checkpoint(old, tmp_path / "old.pth")
+    lines = []
+    state = export_backbone(tmp_path / "old.pth", tmp_path / "o.pth", keep_features=["x", "y", "z"], out=lines.append)
+    text = "\n".join(lines)
+    assert "a guess from the first layer's width (5 input channels" in text and "--feature_list" in text
+    assert "['x', 'y', 'z', 'intensity', 'elongation']" in text
+    before = ckpts["res_model"].state_dict()[FIRST_LAYER_KEY]
+    assert torch.equal(state["model_state"][FIRST_LAYER_KEY], before[..., :3])
+    odd = dict(old, model_state=dict(old["model_state"]))
+    odd["model_state"][FIRST_LAYER_KEY] = torch.zeros(16, 3, 3, 3, 7)
+    save_checkpoint(odd, tmp_path / "odd.pth")
+    with pytest.raises(TransferError, match="needs the pre-training feature list"):
+        export_backbone(tmp_path / "odd.pth", tmp_path / "o7.pth", keep_features=["x", "y", "z"], out=lambda _: None)
 
 
 @pytest.mark.parametrize("kwargs,match", [
-    ({"keep_features": ["x", "y", "z"]}, "needs the pre-training feature list"),
     ({"keep_features": ["x", "y", "z", "timestamp"], "feature_list": WAYMO_FEATURES}, "not among"),
     ({"keep_features": ["x", "y", "intensity"], "feature_list": WAYMO_FEATURES}, "x, y, z"),
     ({"keep_features": ["x", "y", "z", "z"], "feature_list": WAYMO_FEATURES}, "twice"),
@@ -362,8 +393,9 @@ def test_export_cli(ckpts, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "(16, 3, 3, 3, 5) -> (16, 3, 3, 3, 3)" in proc.stdout and out.is_file()
     proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(ckpts["res"]), "--out",
-                           str(out), "--keep_features", "x,y,z"], capture_output=True, text=True)
-    assert proc.returncode == 2 and "--pretrain_cfg" in proc.stderr
+                           str(out), "--keep_features", "x,y,z,timestamp"], capture_output=True, text=True)
+    # no feature list stored: the guess (Waymo's five) does not hold timestamp, and the error says it guessed
+    assert proc.returncode == 2 and "not among" in proc.stderr and "a guess from the first layer" in proc.stderr
 
 
 # --------------------------------------------------------------------------------------------- reporting loader
@@ -532,7 +564,7 @@ def test_export_zero_new_features_gives_a_four_feature_checkpoint_to_a_five_feat
 
 def four_feature_run(tmp_path):
     """A pre-training run folder as tools/train.py leaves it after `--set DATA_CONFIG.COLUMNS x,y,z,intensity`:
-    a 4-channel checkpoint, the unchanged 5-feature config copy and the log recording the resolved features."""
+    a 4-channel checkpoint carrying its resolved config, next to the unchanged 5-feature config copy."""
     cfg = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
     cfg.DATA_CONFIG.DATASET = "FolderDataset"
     cfg.DATA_CONFIG.COLUMNS = "x,y,z,intensity"
@@ -541,12 +573,9 @@ def four_feature_run(tmp_path):
     run = tmp_path / "run"
     (run / "ckpt").mkdir(parents=True)
     (run / "bevmae_pretrain.yaml").write_text((REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml").read_text())
-    (run / "train_20261201-120000.log").write_text(
-        "2026-12-01 12:00:00,000   INFO  cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: "
-        "['x', 'y', 'z', 'intensity']\n"
-        "2026-12-01 12:00:00,000   INFO  cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list: "
-        "['x', 'y', 'z', 'intensity']\n")
-    return save(model, run / "ckpt" / "checkpoint_epoch_1.pth"), model
+    ckpt = run / "ckpt" / "checkpoint_epoch_1.pth"
+    save_checkpoint(checkpoint_state(model, epoch=3, it=30, cfg=cfg), ckpt)
+    return ckpt, model
 
 
 def test_check_transfer_says_why_a_four_feature_checkpoint_misses_a_five_feature_detector(det_tree, tmp_path):
@@ -564,7 +593,7 @@ def test_check_transfer_says_why_a_four_feature_checkpoint_misses_a_five_feature
     proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), *command.split()[2:]],
                           capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert "pre-training features (from the run's log" in proc.stdout
+    assert "pre-training features (from the checkpoint)" in proc.stdout
     code, text = run_check(tmp_path / "backbone_5ch.pth", det_tree["centerpoint"])
     assert code == 0, text
     exported = torch.load(tmp_path / "backbone_5ch.pth", weights_only=True)["model_state"][FIRST_LAYER_KEY]

@@ -7,11 +7,13 @@
         --zero_new_features                       # a 4-feature checkpoint for a 5-feature detector
 
 The output holds `model_state` with the `backbone_3d.*` weights only (no decoder, point token or global_step),
-`version`, and `used_feature_list` (the first layer's input channels, when known). With --keep_features the
+`version` (the source's), `used_feature_list` (the first layer's input channels, when known), `config` (the
+source's pre-training config, when stored), `encoder_class` and `package_version`. With --keep_features the
 first layer's input channels (the last dim of backbone_3d.conv_input.0.weight [16,3,3,3,C]) are kept by name,
 in OpenPCDet's order (x, y, z, then the others as listed); the names of the checkpoint's channels come from
---feature_list, --pretrain_cfg, the checkpoint, or the run folder tools/train.py leaves (its log, then its config
-copy). A feature the checkpoint was not pre-trained on (e.g. elongation, after pre-training on a folder of x, y, z,
+--feature_list, --pretrain_cfg, or the checkpoint (its used_feature_list, stored by tools/train.py and by this
+tool). For a checkpoint that stores none (an older one, or OpenPCDet's / the official BEV-MAE release) they are
+guessed from the first layer's width (5: Waymo's x, y, z, intensity, elongation), and the output says so. A feature the checkpoint was not pre-trained on (e.g. elongation, after pre-training on a folder of x, y, z,
 intensity scans) is refused unless --zero_new_features gives it zero weights: the first layer then computes exactly
 what it learnt, and fine-tuning trains the new channel.
 The file is written atomically.

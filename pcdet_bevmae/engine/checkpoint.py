@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from ..version import __version__
+from .provenance import provenance
 from .weights import apply_plan, load_planned, plan_transfer, spconv_weight_keys, unwrap_model
 
 _LOG = logging.getLogger(__name__)
@@ -51,14 +52,20 @@ def _plain(obj, where):
     raise TypeError(f"{where}: {type(obj).__name__} cannot be stored in a weights-only checkpoint")
 
 
-def checkpoint_state(model, optimizer=None, epoch=None, it=None):
-    return {
+def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None):
+    """OpenPCDet's checkpoint layout (epoch, it, model_state, optimizer_state, version) plus what made it
+    (`provenance.PROVENANCE_KEYS`: the resolved `cfg` as a plain dict, its used_feature_list, the encoder class,
+    the package version)."""
+    model = unwrap_model(model)
+    state = {
         "epoch": None if epoch is None else int(epoch),
         "it": None if it is None else int(it),
-        "model_state": _plain(unwrap_model(model).state_dict(), "model_state"),
+        "model_state": _plain(model.state_dict(), "model_state"),
         "optimizer_state": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"),
         "version": "pcdet_bevmae+" + __version__,
     }
+    state.update(provenance(cfg, model))
+    return state
 
 
 def save_checkpoint(state, filename):

@@ -241,7 +241,7 @@ def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, sta
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
             max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", DATA_DEFAULTS["MAX_BAD_SAMPLE_FRACTION"]),
             show_bar=not args.no_progress,
-            warmup=warmup, amp_dtype=run.amp_dtype, picture=picture)
+            warmup=warmup, amp_dtype=run.amp_dtype, picture=picture, cfg=cfg)
     except TrainingError as err:   # raised on every rank together; said once
         if run.rank == 0:
             logger.error(f"training stopped: {err}")

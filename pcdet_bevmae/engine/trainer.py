@@ -202,11 +202,12 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
 
 def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, total_epochs,
                 start_iter, rank, tb_log, ckpt_dir, logger, ckpt_save_interval=1, max_ckpt_save_num=30,
-                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None, picture=None):
+                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None, picture=None, cfg=None):
     """Returns the mean loss of each epoch trained in this call, the loss of its first iteration, and
     {"steps": optimizer steps taken, "skipped": iterations skipped for a non-finite loss}.
 
-    `warmup` (OpenPCDet's lr_warmup_scheduler) replaces `scheduler` while epoch < OPTIMIZATION.WARMUP_EPOCH."""
+    `warmup` (OpenPCDet's lr_warmup_scheduler) replaces `scheduler` while epoch < OPTIMIZATION.WARMUP_EPOCH;
+    `cfg`, the resolved config, is stored in every checkpoint (with its feature list and the encoder class)."""
     accumulated_iter = start_iter
     bad_monitor = BadSampleMonitor(max_bad_fraction, logger, device)
     epoch_means, first_loss = [], math.nan
@@ -232,6 +233,6 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
             if trained % ckpt_save_interval == 0 or trained == total_epochs:
                 prune_checkpoints(ckpt_dir, max_ckpt_save_num)
                 path = ckpt_dir / f"checkpoint_epoch_{trained}.pth"
-                save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter), path)
+                save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter, cfg=cfg), path)
                 logger.info(f"saved {path}")
     return epoch_means, first_loss, stats

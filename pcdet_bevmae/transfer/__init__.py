@@ -21,15 +21,15 @@ from .check import EncoderStub, build_encoder, check_transfer, project_registrie
 from .encoder import (ENCODER_PREFIXES, FIRST_LAYER_KEY, XYZ, PretrainedLoadError, TransferError, describe_encoder,
                       encoder_prefixes_of, first_layer_hint, format_encoder, input_channel_order, mismatch_hints)
 from .export import export_backbone
-from .features import (LOGGED_FEATURES, features_from_run_log, find_pretrain_features, load_detector_config,
-                       parse_feature_list)
+from .features import (GUESS_NOTE, find_pretrain_features, guess_features, load_detector_config, parse_feature_list,
+                       stored_features)
 from .load import load_encoder_weights
 
 __all__ = [
-    "ENCODER_PREFIXES", "FIRST_LAYER_KEY", "LOGGED_FEATURES", "SPCONV1_TO_KRSC", "SPCONV1_TO_NATIVE", "XYZ",
+    "ENCODER_PREFIXES", "FIRST_LAYER_KEY", "GUESS_NOTE", "SPCONV1_TO_KRSC", "SPCONV1_TO_NATIVE", "XYZ",
     "EncoderStub", "KeyPlan", "PretrainedLoadError", "TransferError", "TransferPlan", "apply_plan", "build_encoder",
     "check_transfer", "convert_spconv1", "describe_encoder", "encoder_prefixes_of", "export_backbone",
-    "features_from_run_log", "find_pretrain_features", "first_layer_hint", "format_encoder", "input_channel_order",
+    "find_pretrain_features", "first_layer_hint", "format_encoder", "input_channel_order",
     "load_detector_config", "load_encoder_weights", "mismatch_hints", "parse_feature_list", "plan_transfer",
-    "project_registries", "spconv_weight_keys",
+    "guess_features", "project_registries", "spconv_weight_keys", "stored_features",
 ]

@@ -62,7 +62,7 @@ def _registries(builder):
 def _known_features(ckpt, state):
     """The checkpoint's input feature names when they can be found without asking, else None."""
     try:
-        return find_pretrain_features(ckpt, state)[0]
+        return find_pretrain_features(ckpt, state, guess=False)[0]
     except (TransferError, ConfigError, OSError):
         return None
 

@@ -11,9 +11,19 @@ from .encoder import (FIRST_LAYER_KEY, XYZ, TransferError, describe_encoder, for
 from .features import find_pretrain_features
 
 
+# The children of OpenPCDet's VoxelBackBone8x / VoxelResBackBone8x. Anything else under backbone_3d. (the official
+# BEV-MAE release keeps its mask_token, decoder, coor_conv and num_conv there) is not the encoder's.
+ENCODER_CHILDREN = ("conv_input", "conv1", "conv2", "conv3", "conv4", "conv_out")
+
+
+def is_encoder_key(key):
+    parts = key.split(".")
+    return len(parts) > 2 and parts[0] == "backbone_3d" and parts[1] in ENCODER_CHILDREN
+
+
 def _backbone_of(ckpt, source):
-    """(backbone_3d.* weights, the first layer's channel dim) of a checkpoint's model_state."""
-    backbone = OrderedDict((k, v) for k, v in source.items() if k.startswith("backbone_3d."))
+    """(the encoder's backbone_3d.* weights, the first layer's channel dim) of a checkpoint's model_state."""
+    backbone = OrderedDict((k, v) for k, v in source.items() if is_encoder_key(k))
     if not backbone:
         raise TransferError(f"{ckpt}: no backbone_3d.* weights (keys start with "
                             f"{sorted({top_module(k) for k in source})})")
@@ -63,6 +73,8 @@ def _print_export(out, ckpt, out_path, state, exported, summary):
         f"{params:,} values")
     if features:
         out(f"  pre-training features (from {origin}): {input_channel_order(features)}")
+    else:
+        out("  pre-training features: unknown (the checkpoint stores none; --feature_list names them)")
     if absent is not None:
         out(f"  first layer {FIRST_LAYER_KEY}: {first_before} -> {tuple(backbone[FIRST_LAYER_KEY].shape)}, "
             f"input channels {channels}")
@@ -72,18 +84,21 @@ def _print_export(out, ckpt, out_path, state, exported, summary):
         out(f"  first layer {FIRST_LAYER_KEY}: {first_before} (unchanged)")
     if dropped:
         out(f"  left out {len(dropped)} keys: {group_keys(dropped)}")
+        inside = [k.split(".", 1)[1] for k in dropped if k.startswith("backbone_3d.")]
+        if inside:
+            out(f"  of them under backbone_3d. but not the encoder's: {group_keys(inside)}")
 
 
 def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretrain_cfg=None, out=print,
                     zero_new_features=False):
-    """Write a checkpoint holding only `backbone_3d.*` (plus version), optionally with the first layer's input
+    """Write a checkpoint holding only the encoder's `backbone_3d.*` weights (plus version and provenance), optionally with the first layer's input
     channels reduced / reordered to `keep_features`. With `zero_new_features`, features of `keep_features` the
     checkpoint was not pre-trained on get zero weights: the first layer then computes exactly what it learnt, and
     fine-tuning trains the new channels from zero. Returns the written state."""
     state = load_checkpoint(ckpt)
     source = state["model_state"]
     backbone, channel_dim = _backbone_of(ckpt, source)
-    dropped = [k for k in source if not k.startswith("backbone_3d.")]
+    dropped = [k for k in source if k not in backbone]
     first = backbone[FIRST_LAYER_KEY]
     in_channels = first.shape[channel_dim]
 
@@ -96,14 +111,20 @@ def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretr
     first_before, absent = tuple(first.shape), None
     if keep_features:
         keep = list(keep_features)
-        absent = _check_keep(keep, channels, zero_new_features)
+        try:
+            absent = _check_keep(keep, channels, zero_new_features)
+        except TransferError as err:
+            raise TransferError(f"{err} (pre-training features from {origin})" if features else str(err)) from None
         new_channels = input_channel_order(keep)
         backbone[FIRST_LAYER_KEY] = _select_channels(first, channel_dim, channels, new_channels)
         channels = new_channels
 
     version = state.get("version") or f"pcdet_bevmae+{__version__}"
     exported = {"model_state": backbone, "version": version,
-                "used_feature_list": list(channels) if channels is not None else None}
+                "used_feature_list": list(channels) if channels is not None else None,
+                # the pre-training config (its feature list is the source's, before --keep_features)
+                "config": state.get("config") if isinstance(state.get("config"), dict) else None,
+                "encoder_class": describe_encoder(backbone)["name"], "package_version": __version__}
     save_checkpoint(exported, out_path)
     _print_export(out, ckpt, out_path, state, exported, (features, origin, first_before, channels, absent, dropped))
     return exported

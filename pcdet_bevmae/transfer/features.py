@@ -1,13 +1,11 @@
 """Detector configs as OpenPCDet reads them, and the names of a checkpoint's input features."""
-import ast
 import os
 from pathlib import Path
 
 from ..config import ConfigError, cfg_from_yaml_file, project_root
+from ..engine.provenance import config_features
 from ..schema import apply_columns
-from .encoder import TransferError
-
-LOGGED_FEATURES = "cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list: "
+from .encoder import TransferError, describe_encoder
 
 
 def load_detector_config(cfg_file, base_dir=None):
@@ -44,49 +42,53 @@ def _features_from_cfg(cfg_file):
     return list(cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list)
 
 
-def features_from_run_log(run_dir):
-    """(used_feature_list, log file) as the newest train_*.log of a run folder records it (after `--set` and
-    DATA_CONFIG.COLUMNS), or (None, None)."""
-    for log_file in sorted(Path(run_dir).glob("train_*.log"), reverse=True):
-        try:
-            lines = log_file.read_text(errors="replace").splitlines()
-        except OSError:
-            continue
-        for line in reversed(lines):
-            if LOGGED_FEATURES in line:
-                try:
-                    value = ast.literal_eval(line.split(LOGGED_FEATURES, 1)[1].strip())
-                except (ValueError, SyntaxError):
-                    break
-                if isinstance(value, list) and all(isinstance(v, str) for v in value):
-                    return value, log_file
-                break
-    return None, None
+# Checkpoints that store no feature list (written by pcdet_bevmae before 0.1.0 stored one, by OpenPCDet, or the
+# official BEV-MAE release): the features OpenPCDet's configs feed for a first layer of that width.
+GUESSED_FEATURES = {
+    3: ["x", "y", "z"],
+    4: ["x", "y", "z", "intensity"],
+    5: ["x", "y", "z", "intensity", "elongation"],  # Waymo; nuScenes feeds x, y, z, intensity, timestamp
+}
+GUESS_NOTE = "a guess from the first layer's width"
 
 
-def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None):
-    """(feature list of the checkpoint's first layer, where it came from).
+def stored_features(state):
+    """The feature list a checkpoint stores (`used_feature_list`, else its config's), or None."""
+    stored = state.get("used_feature_list")
+    if isinstance(stored, (list, tuple)) and stored and all(isinstance(f, str) for f in stored):
+        return list(stored)
+    config = state.get("config")
+    return config_features(config) if isinstance(config, dict) else None
 
-    In order: `feature_list` given, `pretrain_cfg` given, a `used_feature_list` stored in the checkpoint, the
-    config the run's log records (<run>/ckpt/<ckpt>.pth -> <run>/train_*.log: with `--set` and COLUMNS applied),
-    the config copy that tools/train.py leaves in the run folder (<run>/*.yaml).
+
+def guess_features(state):
+    """(feature list, note) for a checkpoint that stores none, from the width of its first layer; (None, None)
+    when the width names no stock feature set."""
+    model_state = state.get("model_state")
+    info = describe_encoder(model_state) if isinstance(model_state, dict) else None
+    width = info["in_channels"] if info else None
+    guess = GUESSED_FEATURES.get(width)
+    if guess is None:
+        return None, None
+    note = (f"{GUESS_NOTE} ({width} input channels; the checkpoint stores no feature list): if it was pre-trained "
+            f"on other features, e.g. nuScenes' x,y,z,intensity,timestamp, pass --feature_list")
+    return list(guess), note
+
+
+def find_pretrain_features(ckpt, state, pretrain_cfg=None, feature_list=None, guess=True):
+    """(feature list of the checkpoint's first layer, where it came from), or (None, None).
+
+    In order: `feature_list` given, `pretrain_cfg` given, the list the checkpoint stores (`used_feature_list`,
+    else its `config`), and, with `guess`, the stock feature set of the first layer's width (the origin then says
+    it is a guess). `ckpt` names the file in messages.
     """
     if feature_list:
         return list(feature_list), "--feature_list"
     if pretrain_cfg:
         return _features_from_cfg(pretrain_cfg), f"--pretrain_cfg {pretrain_cfg}"
-    stored = state.get("used_feature_list")
-    if isinstance(stored, (list, tuple)) and stored:
-        return list(stored), "the checkpoint"
-    run_dir = Path(ckpt).resolve().parent.parent
-    logged, log_file = features_from_run_log(run_dir)
-    if logged:
-        return logged, f"the run's log {log_file}"
-    candidates = sorted(run_dir.glob("*.yaml"))
-    if len(candidates) == 1:
-        try:
-            return _features_from_cfg(candidates[0]), f"the run's config copy {candidates[0]}"
-        except (ConfigError, TransferError, KeyError, AttributeError) as err:
-            raise TransferError(f"could not read the feature list from {candidates[0]} ({err}); pass "
-                                "--pretrain_cfg CFG or --feature_list x,y,z,...") from None
+    stored = stored_features(state)
+    if stored:
+        return stored, "the checkpoint"
+    if guess:
+        return guess_features(state)
     return None, None
