@@ -20,6 +20,7 @@ from pcdet_bevmae.engine.checkpoint import load_checkpoint, load_pretrained
 from pcdet_bevmae.models import BACKBONES_3D
 
 from test_probe import _demo_cfg, _opts, tiny_scenes  # noqa: F401 (tiny_scenes: a fixture)
+from test_train_cli import run as train_run, train_cmd, waymo_root  # noqa: F401 (waymo_root: a fixture)
 from test_transfer import STOCK_TABLES, det_tree, run_check, table_fingerprint  # noqa: F401 (det_tree: a fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -155,3 +156,12 @@ def test_probe_reads_it(official, tiny_scenes):
     state = model.state_dict()
     for key in encoder_keys(model_state):
         assert torch.equal(state[key], model_state[key]), key
+
+
+def test_train_pretrained_model_command_line(official, waymo_root, tmp_path):
+    """`tools/train.py --pretrained_model official.pth`: the log gives 142/142 for backbone_3d and names the 12."""
+    log = train_run(train_cmd(tmp_path / "run", waymo_root, "--pretrained_model", str(official[0]), "--batch_size", "2",
+                              epochs=1))
+    assert "backbone_3d: 142/142" in log
+    ignored = next(line for line in log.splitlines() if "Ignored 12 checkpoint keys not in the model" in line)
+    assert all(f"backbone_3d.{k}" in ignored for k in OFFICIAL_HEADS)
