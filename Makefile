@@ -1,19 +1,29 @@
 # Set-up and the common jobs. `make demo` pre-trains on generated data; `make test` runs the tests.
+# docs/install.md explains the switches below and lists the supported torch / CUDA / spconv combinations.
 PYTHON ?= python3
 VENV ?= .venv
+# e.g. VENV_ARGS=--system-site-packages: the virtualenv sees the system's packages (a working GPU torch)
+VENV_ARGS ?=
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 
-# Without a GPU, take the CPU build of torch (this version is cached locally on many CI images) and
-# spconv's CPU wheel. With one, keep any torch already there and take spconv for CUDA 12.x.
+# TORCH: auto (keep a torch the virtualenv imports; else the CPU build without a GPU, PyPI's CUDA build with one),
+# keep (never install torch), cpu (the CPU build: from pip's own sources when they hold it, e.g. a wheel on disk,
+# else from PyTorch's CPU wheel index), cuda (PyPI's build). SPCONV_EXTRA: the spconv wheel, cpu or cuXXX.
 HAVE_GPU := $(shell command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1 && echo 1)
 ifeq ($(HAVE_GPU),1)
-TORCH_SPEC ?= torch>=2.1,<3
+TORCH_AUTO := cuda
 SPCONV_EXTRA ?= cu124
 else
-TORCH_SPEC ?= torch==2.13.0
+TORCH_AUTO := cpu
 SPCONV_EXTRA ?= cpu
 endif
+TORCH ?= auto
+TORCH_VERSION ?= 2.13.0
+TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
+SPCONV_WHEEL := $(if $(filter cpu,$(SPCONV_EXTRA)),spconv,spconv-$(SPCONV_EXTRA))
+# The install is redone when the choice changes: this file names it.
+INSTALL_CHOICE := $(VENV)/.choice-spconv-$(SPCONV_EXTRA)-torch-$(TORCH)
 
 DEMO_DATA ?= data/demo
 DEMO_CFG ?= cfgs/demo/bevmae_demo.yaml
@@ -59,10 +69,21 @@ OPENPCDET_TEST_DEPS ?= scikit-image
 
 .PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data clean
 
-$(VENV)/.installed: setup.py
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+$(INSTALL_CHOICE):
+	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
+	rm -f $(VENV)/.choice-*
+	touch $@
+
+# One spconv wheel at a time (they share the `spconv` folder): a different one found is removed with the chosen
+# one, which is then installed afresh.
+$(VENV)/.installed: setup.py $(INSTALL_CHOICE)
+	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
 	$(PIP) install -q --upgrade pip
-	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q "$(TORCH_SPEC)"
+	sh tools/scripts/install_torch.sh "$(PY)" "$(TORCH)" "$(TORCH_AUTO)" "$(TORCH_VERSION)" "$(TORCH_CPU_INDEX)"
+	@others="$$($(PIP) list 2>/dev/null | awk '{print tolower($$1)}' | grep -E '^spconv(-cu[0-9]+)?$$' \
+		| grep -vx '$(SPCONV_WHEEL)' || true)"; \
+	if [ -n "$$others" ]; then echo "removing $$others $(SPCONV_WHEEL) (one spconv wheel at a time)"; \
+		$(PIP) uninstall -y -q $$others $(SPCONV_WHEEL) || exit 1; fi
 	$(PIP) install -q -e ".[$(SPCONV_EXTRA),test]"
 	touch $@
 
@@ -93,8 +114,9 @@ $(VENV)/.installed-openpcdet: $(VENV)/.installed-test
 
 test: test-core test-openpcdet
 
+# Without OpenPCDet, whatever the environment says about it (OPENPCDET_SRC is test-openpcdet's).
 test-core: $(VENV)/.installed-test
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests --ignore-glob='tests/test_openpcdet_*.py'
+	env -u OPENPCDET_SRC OMP_NUM_THREADS=1 $(PY) -m pytest -q tests --ignore-glob='tests/test_openpcdet_*.py'
 
 # The tests inside OpenPCDet (tests/test_openpcdet_*.py); a skipped test fails this step.
 test-openpcdet: $(VENV)/.installed-openpcdet

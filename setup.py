@@ -24,8 +24,10 @@ setup(
         "tensorboardX>=2.5",
     ],
     extras_require={
-        # spconv ships one wheel per CUDA version; pick exactly one of these.
+        # spconv ships one wheel per CUDA version; pick exactly one of these (two in one environment share the
+        # `spconv` folder: the package refuses to import then, naming the fix). docs/install.md has the table.
         "cpu": ["spconv>=2.3"],
+        "cu118": ["spconv-cu118>=2.3"],
         "cu121": ["spconv-cu121>=2.3"],
         "cu124": ["spconv-cu124>=2.3"],
         "cu126": ["spconv-cu126>=2.3"],

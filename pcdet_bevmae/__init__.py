@@ -1,6 +1,10 @@
 """BEV-MAE pre-training for OpenPCDet sparse-conv encoders."""
 from .version import __version__
-from .compat import spconv_cpu as _spconv_cpu
+from .compat import spconv_wheels as _spconv_wheels
+
+_spconv_wheels.check_single_spconv(cuda_version=_spconv_wheels.torch_cuda_version())
+
+from .compat import spconv_cpu as _spconv_cpu  # noqa: E402
 
 _spconv_cpu.apply()
 

@@ -31,7 +31,9 @@ from conftest import DetectorDataset  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TOOLS = REPO / "tools"
-HAVE_PCDET = openpcdet.available()
+# OpenPCDet importable (installed, or the tree of $OPENPCDET_SRC), even when it does not work here (a dependency
+# missing): the tests of "without OpenPCDet" do not apply then.
+PCDET_IMPORTABLE = openpcdet.pcdet_importable()
 
 # sha256[:16] of the sorted "key [shape]" lines of OpenPCDet's own state dicts (master 8cacccec, 5 input channels).
 STOCK_TABLES = {
@@ -493,14 +495,14 @@ def test_plan_and_describe(ckpts):
 # --------------------------------------------------------------------------------------------- without OpenPCDet
 
 
-@pytest.mark.skipif(HAVE_PCDET, reason="OpenPCDet is installed here")
+@pytest.mark.skipif(PCDET_IMPORTABLE, reason="OpenPCDet is importable here")
 def test_nothing_registered_without_openpcdet():
     assert not openpcdet.available()
     assert "not installed" in openpcdet.unavailable_reason()
     assert "BEVMAE" not in sys.modules.get("pcdet.models.detectors", EasyDict(__all__={})).__all__
 
 
-@pytest.mark.skipif(HAVE_PCDET, reason="OpenPCDet is installed here")
+@pytest.mark.skipif(PCDET_IMPORTABLE, reason="OpenPCDet is importable here")
 def test_detector_config_without_openpcdet_says_how_to_install(det_tree, ckpts):
     proc = subprocess.run([sys.executable, str(TOOLS / "train.py"), "--cfg_file", str(det_tree["centerpoint"]),
                            "--pretrained_model", str(ckpts["res"])], capture_output=True, text=True,
