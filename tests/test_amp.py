@@ -18,7 +18,7 @@ import pcdet_bevmae  # noqa: F401
 from conftest import make_tiny_cfg
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
 from pcdet_bevmae.engine.optimization import build_optimizer
-from pcdet_bevmae.models.amp import amp_settings, keep_input_layer_fp32
+from pcdet_bevmae.models.amp import amp_settings, cpu_has_fast_bf16, keep_input_layer_fp32, training_amp
 from pcdet_bevmae.models.encoders import VoxelResBackBone8x
 from pcdet_bevmae.models.losses import density_loss, masked_chamfer
 from test_ablations import tiny_voxel_cfg
@@ -181,10 +181,25 @@ def test_sparse_decoder_equals_dense_under_autocast(one_thread):
     assert math.isclose(out["dense"], out["sparse"], rel_tol=5e-3), out
 
 
-@pytest.mark.parametrize("amp_dtype,expect", [("auto", "bfloat16 autocast;"), ("float16", "float16 autocast with a GradScaler")])
+def test_use_amp_falls_back_to_fp32_on_a_cpu_without_fast_bf16():
+    assert training_amp("cpu", "auto", fast_bf16=True) == (torch.bfloat16, False, None)
+    dtype, scaler, note = training_amp("cpu", "auto", fast_bf16=False)
+    assert dtype is None and not scaler and "training in fp32" in note and "AMP_DTYPE bfloat16" in note
+    dtype, _, note = training_amp("cpu", "bfloat16", fast_bf16=False)  # asked for by name: kept, with a warning
+    assert dtype == torch.bfloat16 and "emulated" in note
+    assert training_amp("cpu", "float16", fast_bf16=False) == (torch.float16, True, None)
+    assert training_amp("cuda", "auto", fast_bf16=False) == (torch.float16, True, None)
+
+
+FAST_BF16 = cpu_has_fast_bf16()
+AUTO_ON_THIS_CPU = "bfloat16 autocast;" if FAST_BF16 else None
+
+
+@pytest.mark.parametrize("amp_dtype,expect", [("auto", AUTO_ON_THIS_CPU), ("bfloat16", "bfloat16 autocast;"),
+                                              ("float16", "float16 autocast with a GradScaler")])
 def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path):
-    """`tools/train.py --use_amp` end to end on generated scans: CPU bf16 by default, fp16 + GradScaler on
-    request (CUDA's path)."""
+    """`tools/train.py --use_amp` end to end on generated scans: CPU bf16 by default where the CPU has fast bf16,
+    fp32 with one log line where it has not; bf16 or fp16 + GradScaler (CUDA's path) on request."""
     from pcdet_bevmae.demo import write_folder
     from test_faults import folder_cmd, run
 
@@ -192,7 +207,10 @@ def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path):
     write_folder(scans, num_frames=4, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
     out = tmp_path / "run"
     log = run(folder_cmd(out, scans, "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
-    assert f"AMP on cpu: {expect}" in log
+    if expect is None:
+        assert log.count("--use_amp: training in fp32: this CPU") == 1 and "AMP on cpu" not in log
+    else:
+        assert f"AMP on cpu: {expect}" in log
     losses = re.search(r"epoch 1/1: mean loss ([0-9.]+) over (\d+) iterations", log)
     assert losses and math.isfinite(float(losses.group(1))) and int(losses.group(2)) == 2
     state = torch.load(out / "ckpt" / "checkpoint_epoch_1.pth", weights_only=True)

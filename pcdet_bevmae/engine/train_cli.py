@@ -20,7 +20,7 @@ import torch
 
 from ..config import ConfigError, log_config_to_file, project_root
 from ..defaults import DATA_DEFAULTS, MASKING_STEPS
-from ..models.amp import amp_settings, keep_input_layer_fp32
+from ..models.amp import keep_input_layer_fp32, training_amp
 from ..schema import load_config, validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
@@ -50,8 +50,9 @@ def build_parser():
     parser.add_argument("--local_rank", "--local-rank", dest="local_rank", type=int, default=None)
     parser.add_argument("--max_ckpt_save_num", type=int, default=30)
     parser.add_argument("--use_amp", action="store_true", default=False,
-                        help="mixed precision: fp16 autocast + GradScaler on CUDA, bf16 autocast on CPU "
-                             "(OPTIMIZATION.AMP_DTYPE float16 for fp16 there)")
+                        help="mixed precision: fp16 autocast + GradScaler on CUDA, bf16 autocast on a CPU with "
+                             "AVX512 / AMX and fp32 on one without (OPTIMIZATION.AMP_DTYPE float16 / bfloat16 "
+                             "to choose)")
     parser.add_argument("--output_dir", type=str, default=None, help="default: output/<group>/<cfg>/<extra_tag>")
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
@@ -162,7 +163,9 @@ def set_up(args, cfg):
 
     device = torch.device(f"cuda:{torch.cuda.current_device()}" if torch.cuda.is_available() else "cpu")
     use_amp = args.use_amp or optim_cfg.USE_AMP
-    amp_dtype, use_scaler = amp_settings(device.type, optim_cfg.AMP_DTYPE) if use_amp else (None, False)
+    amp_dtype, use_scaler, amp_note = training_amp(device.type, optim_cfg.AMP_DTYPE) if use_amp else (None, False, None)
+    if amp_note:
+        (logger.info if amp_dtype is None else logger.warning)(amp_note)
     tb_log = None
     if rank == 0:
         from tensorboardX import SummaryWriter

@@ -8,6 +8,9 @@
   forward is wrapped on the instance, so the module tree and the state_dict keys stay those of the stock
   encoder.
 - The loss terms run in fp32, outside autocast, whatever the autocast dtype (`float32_outside_autocast`).
+- A CPU without bf16 support in oneDNN (AVX2 only, no AVX512 / AMX) emulates bf16 many times slower than fp32:
+  there `--use_amp` with AMP_DTYPE auto trains in fp32 and logs why (`training_amp`); AMP_DTYPE bfloat16 asks for
+  the emulation anyway, with a warning.
 """
 import functools
 
@@ -24,6 +27,35 @@ def amp_settings(device_type, amp_dtype="auto"):
     else:
         dtype = _DTYPES[amp_dtype]
     return dtype, dtype == torch.float16
+
+
+def cpu_has_fast_bf16():
+    """Whether torch's CPU kernels (oneDNN) support bf16 on this CPU: AVX512 (BW, VL, DQ) or AMX; an AVX2-only CPU
+    emulates it element by element."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def training_amp(device_type, amp_dtype="auto", fast_bf16=None):
+    """(autocast dtype or None for fp32, use a GradScaler, a sentence for the log or None) of `--use_amp`.
+
+    As `amp_settings`, except on a CPU without fast bf16 (`fast_bf16`, else `cpu_has_fast_bf16()`): AMP_DTYPE auto
+    then trains in fp32, and bfloat16 keeps bf16 with a warning that it is emulated."""
+    dtype, use_scaler = amp_settings(device_type, amp_dtype)
+    if device_type != "cpu" or dtype != torch.bfloat16:
+        return dtype, use_scaler, None
+    fast = cpu_has_fast_bf16() if fast_bf16 is None else fast_bf16
+    if fast:
+        return dtype, use_scaler, None
+    cpu = torch.backends.cpu.get_cpu_capability()
+    if amp_dtype == "auto":
+        return None, False, (f"--use_amp: training in fp32: this CPU ({cpu}) has no fast bf16 (AVX512 or AMX), and "
+                             "emulated bf16 is many times slower than fp32 (docs/benchmarks.md); "
+                             "--set OPTIMIZATION.AMP_DTYPE bfloat16 uses it anyway")
+    return dtype, use_scaler, (f"--use_amp with AMP_DTYPE bfloat16: this CPU ({cpu}) has no fast bf16 (AVX512 or "
+                               "AMX): emulated, many times slower than fp32")
 
 
 def keep_input_layer_fp32(encoder):
