@@ -163,3 +163,19 @@ def test_default_workers_never_exceed_the_cpu_count(monkeypatch):
     for cpus, want in ((2, 2), (1, 1), (16, 4), (None, 1)):
         monkeypatch.setattr(train_cli.os, "cpu_count", lambda cpus=cpus: cpus)
         assert train_cli.build_parser().parse_args(["--cfg_file", "x.yaml"]).workers == want
+
+
+def test_outputs_land_under_the_project_roots_output_from_any_cwd(tmp_path, waymo_root):
+    """As OpenPCDet: `cd tools && python train.py --cfg_file ../cfgs/...` writes to <project>/output/, not tools/."""
+    import shutil
+
+    project = tmp_path / "project"
+    (project / "cfgs" / "demo").mkdir(parents=True)
+    (project / "tools").mkdir()
+    shutil.copytree(REPO / "cfgs" / "dataset_configs", project / "cfgs" / "dataset_configs")
+    shutil.copy(CFG, project / "cfgs" / "demo" / "mine.yaml")
+    cmd = [sys.executable, str(REPO / "tools" / "train.py"), "--cfg_file", "../cfgs/demo/mine.yaml", "--workers", "0",
+           "--epochs", "1", "--no_progress", "--extra_tag", "t", "--set", "DATA_CONFIG.DATA_PATH", str(waymo_root), *TINY]
+    run(cmd, cwd=project / "tools")
+    assert (project / "output" / "demo" / "mine" / "t" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
+    assert not (project / "tools" / "output").exists()

@@ -53,7 +53,8 @@ def build_parser():
                         help="mixed precision: fp16 autocast + GradScaler on CUDA, bf16 autocast on a CPU with "
                              "AVX512 / AMX and fp32 on one without (OPTIMIZATION.AMP_DTYPE float16 / bfloat16 "
                              "to choose)")
-    parser.add_argument("--output_dir", type=str, default=None, help="default: output/<group>/<cfg>/<extra_tag>")
+    parser.add_argument("--output_dir", type=str, default=None, help="default: <project root>/output/<group>/<cfg>/<extra_tag>, the project root "
+                        "being the folder that holds the config's cfgs/ tree (else the working directory)")
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
@@ -146,7 +147,9 @@ def set_up(args, cfg):
         set_random_seed(args.seed + rank)
 
     group, tag = cfg_group_and_tag(args.cfg_file)
-    output_dir = Path(args.output_dir) if args.output_dir else Path.cwd() / "output" / group / tag / args.extra_tag
+    # As OpenPCDet: under the project root's output/ (the folder holding the config's cfgs/ tree), from any cwd.
+    default_dir = project_root(args.cfg_file) / "output" / group / tag / args.extra_tag
+    output_dir = Path(args.output_dir) if args.output_dir else default_dir
     ckpt_dir = output_dir / "ckpt"
     if rank == 0:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
