@@ -7,7 +7,7 @@ fp32), per decoder (DECODER.SPARSE False: the dense 3x3 conv; True: the sparse o
 Each run pre-trains the demo config for one epoch of FRAMES generated demo frames at batch size 1 (FRAMES
 iterations) in a fresh process; the time is the training loop's (from the log's first line to its last), so
 Python's start-up and the data generation are left out. Prints one line per run and, last, per decoder the ratio
-bf16 / fp32 of the median times. Whether this CPU has fast bf16: `python -c "import torch;
+bf16 / fp32 of the median times, with min-max of each. Whether this CPU has fast bf16: `python -c "import torch;
 print(torch.backends.cpu.get_cpu_capability(), torch.ops.mkldnn._is_mkldnn_bf16_supported())"`.
 """
 import argparse
@@ -66,8 +66,9 @@ def main():
                     print(f"DECODER.SPARSE {sparse!s:5} {'bf16' if bf16 else 'fp32'}: {seconds:7.1f} s "
                           f"({args.frames} iterations)", flush=True)
     for sparse in (False, True):
-        fp32, bf16 = spread(times[(sparse, False)])[0], spread(times[(sparse, True)])[0]
-        print(f"DECODER.SPARSE {sparse}: bf16 / fp32 = {bf16 / fp32:.1f}x ({bf16:.1f} s / {fp32:.1f} s)")
+        (fp32, fp32_min, fp32_max), (bf16, bf16_min, bf16_max) = (spread(times[(sparse, b)]) for b in (False, True))
+        print(f"DECODER.SPARSE {sparse}: bf16 / fp32 = {bf16 / fp32:.1f}x (median {bf16:.1f} s, {bf16_min:.1f}-"
+              f"{bf16_max:.1f} / median {fp32:.1f} s, {fp32_min:.1f}-{fp32_max:.1f})")
 
 
 if __name__ == "__main__":
