@@ -4,8 +4,11 @@ spconv ships one wheel per build (`spconv` for CPU, `spconv-cu118`, `spconv-cu12
 same `spconv` package folder: with two of them installed, the files of one overwrite the other's and `import
 spconv` mixes builds. The package refuses to import then, naming the wheels and the command that leaves one.
 """
+import os
 import re
+import sys
 from importlib import metadata
+from pathlib import Path
 
 _SPCONV_WHEEL = re.compile(r"^spconv(-cu\d+)?$")
 
@@ -18,12 +21,30 @@ def _normalized(name):
     return re.sub(r"[-_.]+", "-", name).lower()
 
 
+def _spconv_distributions():
+    """The installed distributions whose metadata folder on sys.path starts with `spconv` (a directory listing
+    per path entry: reading every distribution's metadata would slow every import of the package down)."""
+    found = []
+    for entry in sys.path:
+        try:
+            names = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for name in names:
+            if name.lower().startswith("spconv") and name.endswith((".dist-info", ".egg-info")):
+                found.append(metadata.PathDistribution(Path(entry or ".") / name))
+    return found
+
+
 def installed_spconv_wheels(distributions=None):
     """Sorted names of the spconv wheels installed (spconv, spconv-cu121, ...)."""
-    dists = metadata.distributions() if distributions is None else distributions
+    dists = _spconv_distributions() if distributions is None else distributions
     names = set()
     for dist in dists:
-        name = _normalized(dist.metadata.get("Name") or "")
+        try:
+            name = _normalized(dist.metadata.get("Name") or "")
+        except (AttributeError, OSError, ValueError):  # a broken distribution's metadata: not ours to judge
+            continue
         if _SPCONV_WHEEL.match(name):
             names.add(name)
     return sorted(names)
