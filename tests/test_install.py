@@ -124,3 +124,18 @@ def test_install_torch_script(tmp_path, mode, have_torch, local_wheel, code, pip
     assert calls == pip_calls
     if mode == "keep":
         assert "VENV_ARGS=--system-site-packages TORCH=keep" in proc.stderr
+
+
+def test_make_demo_with_another_extra_replaces_the_spconv_wheel(venv):
+    """`make demo SPCONV_EXTRA=cu121` after a CPU install: the install is redone (the CPU wheel removed first)
+    before the viz extra is added with the same wheel, never a second one next to the first."""
+    future = (REPO / "setup.py").stat().st_mtime + 1030
+    (venv / ".installed-viz").touch()
+    os.utime(venv / ".installed-viz", (future, future))
+    assert "pip " not in make_dry(venv, "demo", "SPCONV_EXTRA=cpu", "TORCH=auto")  # the same choice: nothing installed
+    plan = make_dry(venv, "demo", "SPCONV_EXTRA=cu121", "TORCH=auto")
+    lines = plan.splitlines()
+    core = next(i for i, line in enumerate(lines) if '-e ".[cu121,test]"' in line)
+    viz = next(i for i, line in enumerate(lines) if '-e ".[cu121,viz]"' in line)
+    removal = next(i for i, line in enumerate(lines) if "grep -vx 'spconv-cu121'" in line)
+    assert removal < core < viz and '.[cpu,' not in plan
