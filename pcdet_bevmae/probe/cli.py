@@ -55,6 +55,9 @@ def build_parser():
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
     tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
     tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")
+    tune.add_argument("--report", nargs="+", default=None, metavar="JSON",
+                      help="print one table from the --json files of runs split over processes (seeds or points); "
+                           "no training")
     tune.add_argument("--variant", nargs=3, action="append", default=None, metavar=("NAME", "CFG", "CKPT"),
                       help="ablations: a pre-training variant (its config and checkpoint), repeated; compared "
                            "with each other and with random init at one --train_frames value")
@@ -76,6 +79,9 @@ def resolve_data(args, cfg, path=None):
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if "--report" in argv:
+        return report_main(argv)
     args = build_parser().parse_args(argv)
     if args.seeds < 1 or args.epochs < 1:
         raise SystemExit("--seeds and --epochs must be positive")
@@ -135,6 +141,21 @@ def main(argv=None):
         log(f"probe_map_difference={mean_and_std(final['difference']['probe_map'])[0]:+.4f}")
     log(f"probe_map={mean_and_std(rows[0][1]['probe_map'])[0]:.4f}")
     return {label: results for label, results in runs}
+
+
+def report_main(argv):
+    from .study import report_runs
+
+    parser = argparse.ArgumentParser(description="one table from fine-tuning runs split over processes")
+    parser.add_argument("--report", nargs="+", required=True, metavar="JSON")
+    parser.add_argument("--json", default=None, help="also write the merged runs here")
+    args = parser.parse_args(argv)
+    try:
+        table, merged = report_runs(args.report, args.json)
+    except (ProbeError, FileNotFoundError, KeyError, ValueError) as err:
+        raise SystemExit(f"probe: --report: {err}")
+    log(table)
+    return merged
 
 
 def diagnose_main(args, cfg):

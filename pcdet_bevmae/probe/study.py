@@ -301,3 +301,31 @@ def run_ablations(base_cfg, data_path, variants, opts, seeds, load_cfg):
         Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
         log(f"wrote {opts.json}")
     return payload
+
+
+# ----------------------------------------------------------------------------- runs split over processes
+
+def report_runs(paths, out_json=None):
+    """One table from the JSON files of several sweep (or several ablation) runs of the same protocol, e.g. the
+    seeds split over processes: every run record is kept, and the table is made over the union of seeds."""
+    payloads = [json.loads(Path(p).read_text()) for p in paths]
+    kinds = {p.get("kind") for p in payloads}
+    if len(kinds) != 1 or kinds - {"finetune_sweep", "finetune_ablations"}:
+        raise ProbeError(f"--report: give JSON files of one kind (sweep or ablations), got {sorted(map(str, kinds))}")
+    steps = {p["args"].get("steps") for p in payloads}
+    frames = {tuple(p["held_out_frames"]) for p in payloads}
+    if len(steps) != 1 or len(frames) != 1:
+        raise ProbeError("--report: the files differ in --steps or in their held-out frames")
+    records = [r for p in payloads for r in p["runs"]]
+    seeds = sorted({r["seed"] for r in records})
+    if kinds == {"finetune_sweep"}:
+        points = sorted({r["point"] for r in records})
+        class_names = list(records[0]["ap"])
+        table, summary = sweep_table(records, points, seeds, class_names)
+    else:
+        variants = [v[0] for v in payloads[0]["variants"]]
+        table, summary = ablation_table(records, variants, seeds)
+    merged = dict(payloads[0], runs=records, seeds=seeds, summary=summary, merged_from=[str(p) for p in paths])
+    if out_json:
+        Path(out_json).write_text(json.dumps(merged, indent=2, default=str) + "\n")
+    return table, merged

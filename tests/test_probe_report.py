@@ -1,0 +1,48 @@
+"""`tools/probe.py --report`: runs split over processes give the table of one run over the union of seeds."""
+import json
+
+import numpy as np
+import pytest
+
+from pcdet_bevmae.probe.cli import main
+from pcdet_bevmae.probe.features import ProbeError
+from pcdet_bevmae.probe.study import report_runs
+
+CLASSES = ("Vehicle", "Pedestrian")
+
+
+def record(init, seed, value, point=8):
+    ap = {name: {"1.0": value, "2.0": value} for name in CLASSES}
+    return {"init": init, "train_frames": point, "seed": seed, "probe_map": value, "ap": ap,
+            "mean": {"1.0": value, "2.0": value}, "point": point}
+
+
+def sweep_file(path, seeds, pre, rnd, steps=24):
+    runs = [r for s, a, b in zip(seeds, pre, rnd) for r in (record("pretrained", s, a), record("random", s, b))]
+    payload = {"kind": "finetune_sweep", "ckpt": "x.pth", "seeds": seeds, "held_out_frames": ["f0", "f1"],
+               "args": {"steps": steps}, "summary": [], "runs": runs, "seconds": 1.0}
+    path.write_text(json.dumps(payload))
+    return path
+
+
+def test_two_halves_make_the_table_of_the_whole(tmp_path, capsys):
+    a = sweep_file(tmp_path / "a.json", [0, 1, 2], [0.5, 0.6, 0.7], [0.4, 0.45, 0.5])
+    b = sweep_file(tmp_path / "b.json", [3, 4], [0.55, 0.65], [0.5, 0.5])
+    table, merged = report_runs([a, b], tmp_path / "all.json")
+    diff = np.array([0.1, 0.15, 0.2, 0.05, 0.15])
+    half = 2.7764 * diff.std(ddof=1) / np.sqrt(5)                 # t_{0.975, 4}
+    (row,) = merged["summary"]
+    np.testing.assert_allclose(row["difference"], [diff.mean(), diff.std(ddof=1), diff.mean() - half,
+                                                   diff.mean() + half], rtol=1e-9)
+    assert row["wins"] == 5 and merged["seeds"] == [0, 1, 2, 3, 4] and len(merged["runs"]) == 10
+    assert f"{diff.mean():+.3f} [{diff.mean() - half:+.3f}, {diff.mean() + half:+.3f}]" in table
+    assert json.loads((tmp_path / "all.json").read_text())["summary"] == merged["summary"]
+    main(["--report", str(a), str(b)])
+    assert f"{diff.mean():+.3f}" in capsys.readouterr().out
+
+
+def test_files_of_other_protocols_are_refused(tmp_path):
+    a = sweep_file(tmp_path / "a.json", [0], [0.5], [0.4], steps=24)
+    b = sweep_file(tmp_path / "b.json", [1], [0.5], [0.4], steps=240)
+    with pytest.raises(ProbeError, match="--steps"):
+        report_runs([a, b])
