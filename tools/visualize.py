@@ -7,7 +7,8 @@ The frame (`.npy` / `.bin`, the config's src_feature_list columns) goes through 
 augmentation; the mask is drawn with `--seed` (as the dataset would for sample 0 of epoch 0). The picture, in
 metres, north up: light grey visible cells, light orange masked cells, dark grey points of visible cells, blue
 true points and red predicted points of the masked cells, with a legend of the counts. (VoxelMAE: columns of
-fine voxels instead of cells.) Training writes the same picture to TensorBoard (OPTIMIZATION.BEV_PICTURE_INTERVAL).
+fine voxels instead of cells.) Below it a side view, z against x, of the strip of cells (dashed above) whose
+masked cells hold the most points: its visible points, and the masked cells' true and predicted points. Training writes the same picture to TensorBoard (OPTIMIZATION.BEV_PICTURE_INTERVAL).
 """
 import argparse
 import sys
@@ -25,8 +26,9 @@ def parse_args(argv=None):
     parser.add_argument("--cfg_file", required=True)
     parser.add_argument("--frame", required=True, help="one scan, .npy or .bin")
     parser.add_argument("--out", default="bev.png")
-    parser.add_argument("--inches", type=float, default=8.0, help="side of the (square) picture in inches")
-    parser.add_argument("--dpi", type=int, default=120, help="pixels per inch (8 x 120: 960 x 960 px)")
+    parser.add_argument("--inches", type=float, default=8.0, help="width of the picture in inches (the BEV is "
+                                                                   "square, the side view below adds 40 %%)")
+    parser.add_argument("--dpi", type=int, default=120, help="pixels per inch (8 x 120: 960 x 1344 px)")
     parser.add_argument("--seed", type=int, default=0, help="mask seed")
     parser.add_argument("--set", dest="set_cfgs", nargs=argparse.REMAINDER, default=None)
     args = parser.parse_args(argv)
