@@ -28,7 +28,8 @@ BEV_STEP = "DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking]"
 VOXEL_STEP = "DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking]"
 ABSENT = "<absent>"
 
-# file -> every value that differs from cfgs/waymo/bevmae_pretrain.yaml once both are validated
+# file -> every value that differs from cfgs/waymo/bevmae_pretrain_paper.yaml (the paper's recipe) once both are
+# validated
 EXPECTED_DIFF = {
     # component table
     "components_coord_absolute": {f"{BEV_STEP}.COORD_TARGET": "absolute", "MODEL.LOSS.W_DENSITY": 0.0},
@@ -84,9 +85,9 @@ def test_ablation_folder_has_one_config_per_table_row():
 @pytest.mark.parametrize("name", sorted(EXPECTED_DIFF))
 def test_ablation_config_validates_and_differs_by_its_switch_only(name, monkeypatch):
     monkeypatch.chdir(REPO / "tools")  # loads from another folder too (the base path resolves upwards)
-    base = flatten(to_plain(validate_config(cfg_from_yaml_file(REPO / "cfgs/waymo/bevmae_pretrain.yaml"))))
+    base = flatten(to_plain(validate_config(cfg_from_yaml_file(REPO / "cfgs/waymo/bevmae_pretrain_paper.yaml"))))
     text = (ABLATION_DIR / f"{name}.yaml").read_text()
-    assert text.count("_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml") == 1
+    assert text.count("_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml") == 1
     got = flatten(to_plain(load_ablation(name)))
     diff = {k: got.get(k, ABSENT) for k in set(base) | set(got) if base.get(k, ABSENT) != got.get(k, ABSENT)}
     assert diff == EXPECTED_DIFF[name]

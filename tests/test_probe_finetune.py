@@ -178,6 +178,10 @@ def test_ablation_configs_load_and_differ_from_the_demo_config_as_named():
     base = load_cfg(argparse.Namespace(cfg_file=DEMO_CFG, set_cfgs=None))
     assert masking(base).MASK_RATIO == 0.7 and base.MODEL.VFE.POINT_TOKEN is True
     assert cfg("no_token").MODEL.VFE.POINT_TOKEN is False
+    # the ablations vary the paper's recipe, whatever the shipped default is
+    paper = load_cfg(argparse.Namespace(cfg_file=str(REPO / "cfgs" / "demo" / "bevmae_demo_paper.yaml"), set_cfgs=None))
+    for c in (paper, cfg("no_token")):
+        assert masking(c).COORD_TARGET == "normalized" and c.MODEL.LOSS.W_DENSITY == 1.0
     assert cfg("coord_norm").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_norm")).COORD_TARGET == "normalized"
     assert cfg("coord_abs").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_abs")).COORD_TARGET == "absolute"
     assert masking(cfg("ratio_0.5")).MASK_RATIO == 0.5 and masking(cfg("ratio_0.9")).MASK_RATIO == 0.9

@@ -1,7 +1,7 @@
 # A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again
 # and restates the demo's keys of it (lists replace wholesale), so both loaders read the same config.
-_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
+_BASE_CONFIG_: cfgs/demo/bevmae_demo_paper.yaml
 # Coordinate target only, in metres (absolute), no density target.
 
 DATA_CONFIG:

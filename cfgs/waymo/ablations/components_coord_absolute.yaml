@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Component table, row 'Coord. (w/o norm)', LT on (paper: 65.66 / 63.09 L2 mAP / APH).
 # Chamfer on metric offsets to the cell centre (COORD_TARGET: absolute); no density term.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
 # the same config as this project's loader.

@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Component table, row 'Coord. (w norm)', LT on (paper: 66.20 / 63.71).
 # Chamfer on normalized offsets (the default target); no density term.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 MODEL:
     LOSS:

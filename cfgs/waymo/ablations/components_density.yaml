@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Component table, row 'Density', LT on (paper: 65.80 / 63.27).
 # Density term only (DENSITY_TARGET: occupied_volume, the default); no Chamfer term.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 MODEL:
     LOSS:

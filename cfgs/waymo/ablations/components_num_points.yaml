@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Component table, row 'Number of points', LT on (paper: 65.32 / 62.88).
 # Voxel-MAE's target: the raw point count of each masked cell as the only term.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
 # the same config as this project's loader.

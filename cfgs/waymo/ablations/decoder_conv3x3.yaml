@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Decoder table, row 'One-layer 3x3 Conv' (paper: 66.70 / 64.25, cost 1x).
 # The default decoder: the base config unchanged.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
 # the same config as this project's loader.

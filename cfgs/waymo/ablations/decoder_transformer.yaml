@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Decoder table, row 'Transformer block' (paper: 65.80 / 63.26, cost 1.4x).
 # One pre-norm block of multi-head self-attention over 8 x 8-cell windows of the BEV map, then an MLP.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 MODEL:
     DECODER:

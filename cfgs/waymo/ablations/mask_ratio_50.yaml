@@ -1,6 +1,6 @@
 # BEV-MAE ablation, Masking-ratio table, row 50% (paper: 66.45 / 64.00).
 # MASK_RATIO: 0.5 of each sample's non-empty BEV cells.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
 # the same config as this project's loader.

@@ -2,7 +2,7 @@
 # 70% of the non-empty fine voxels leave the input; a sparse inverse-conv decoder predicts the points of
 # each masked voxel (offsets / voxel size), scored with the same Chamfer distance.
 # MAP_TO_BEV stays from the base config but is not used.
-_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain.yaml
+_BASE_CONFIG_: cfgs/waymo/bevmae_pretrain_paper.yaml
 
 # OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: naming the dataset config here as well gives it
 # the same config as this project's loader.
