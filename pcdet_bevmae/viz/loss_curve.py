@@ -10,43 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets.waymo_convert.tfrecord import read_records
+from ..datasets.waymo_convert.wire import WireError, fields as _fields
 
 
 class EventFileError(ValueError):
     """An event file whose messages cannot be decoded."""
-
-
-def _varint(data, pos):
-    value, shift = 0, 0
-    while True:
-        if pos >= len(data):
-            raise EventFileError("truncated varint")
-        byte = data[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if not byte & 0x80:
-            return value, pos
-        shift += 7
-
-
-def _fields(data):
-    """(field number, wire type, value) of one message: ints for varints, bytes otherwise."""
-    pos = 0
-    while pos < len(data):
-        key, pos = _varint(data, pos)
-        number, wire = key >> 3, key & 7
-        if wire == 0:
-            value, pos = _varint(data, pos)
-        elif wire == 1:
-            value, pos = data[pos:pos + 8], pos + 8
-        elif wire == 2:
-            length, pos = _varint(data, pos)
-            value, pos = data[pos:pos + length], pos + length
-        elif wire == 5:
-            value, pos = data[pos:pos + 4], pos + 4
-        else:
-            raise EventFileError(f"unsupported wire type {wire}")
-        yield number, wire, value
 
 
 def _scalars_of_event(data):
@@ -78,7 +46,7 @@ def read_scalars(run_dir, tag):
                 for name, value in values:
                     if name == tag:
                         by_step[step] = value
-        except (EventFileError, ValueError) as err:
+        except (WireError, ValueError) as err:
             if not by_step:
                 raise EventFileError(f"{path}: {err}") from err
             # a run still writing leaves a partial last record: keep what came before it

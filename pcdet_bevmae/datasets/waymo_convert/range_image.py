@@ -17,22 +17,18 @@ import zlib
 
 import numpy as np
 
+from .wire import WireError, read_varint
+
 
 class RangeImageError(ValueError):
     pass
 
 
 def _varint(buf, pos):
-    result, shift = 0, 0
-    while True:
-        if pos >= len(buf):
-            raise RangeImageError("truncated varint in MatrixFloat")
-        byte = buf[pos]
-        pos += 1
-        result |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return result, pos
-        shift += 7
+    try:
+        return read_varint(buf, pos)
+    except WireError:
+        raise RangeImageError("truncated varint in MatrixFloat") from None
 
 
 def _skip(buf, pos, wire_type):
