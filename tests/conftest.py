@@ -30,14 +30,15 @@ TINY_RANGE = [0.0, 0.0, -2.0, 6.4, 6.4, 4.0]
 _LOADED = {}
 
 
-def shipped_cfg(name="bevmae_pretrain"):
-    """A fresh copy of cfgs/waymo/<name>.yaml (loaded once per session)."""
+def shipped_cfg(name="bevmae_pretrain_paper"):
+    """A fresh copy of cfgs/waymo/<name>.yaml (loaded once per session); by default the paper's recipe, whose
+    target and density term the tests' hand computations follow."""
     if name not in _LOADED:
         _LOADED[name] = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / f"{name}.yaml")
     return copy.deepcopy(_LOADED[name])
 
 
-def make_tiny_cfg(name="bevmae_pretrain", pcr=TINY_RANGE, ratio=0.7, max_points=5, max_voxels=20000,
+def make_tiny_cfg(name="bevmae_pretrain_paper", pcr=TINY_RANGE, ratio=0.7, max_points=5, max_voxels=20000,
                   augment=False, shuffle=False, coord_target="normalized", density_target="occupied_volume"):
     """The shipped config (same structure, same steps) on a tiny range; augmentation and shuffling off unless
     asked for, so point order and positions are predictable."""
