@@ -36,6 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..processor.sample_rng import RNG_KEY
+from . import sample_identity
+
 _LOG = logging.getLogger(__name__)
 _STATE = {"registered": False, "error": None}
 _ORIGINALS = {}
@@ -97,11 +100,13 @@ def register():
 
     from ..models import PointTokenVFE
     from ..processor.bev_masking import bev_mae_masking
+    from ..processor.voxel_masking import voxel_mae_masking
 
     OpenPCDetBEVMAE = _detector_class()
     vfe.__all__["PointTokenVFE"] = PointTokenVFE
     detectors.__all__["BEVMAE"] = OpenPCDetBEVMAE
     DataProcessor.bev_mae_masking = bev_mae_masking
+    DataProcessor.voxel_mae_masking = voxel_mae_masking
     _install(DatasetTemplate, "__init__", _dataset_init)
     _install(DatasetTemplate, "prepare_data", _prepare_data)
     _install(DatasetTemplate, "collate_batch", _collate_batch)
@@ -160,10 +165,14 @@ def _detector_class():
 # Datasets: label-free pre-training and collate, for BEV-MAE data configs only
 
 
+MASKING_STEPS = ("bev_mae_masking", "voxel_mae_masking")
+
+
 def is_bevmae_data_config(dataset_cfg):
-    """A BEV-MAE data config lists the bev_mae_masking step in its DATA_PROCESSOR."""
+    """A BEV-MAE data config lists a masking step (bev_mae_masking, or voxel_mae_masking of the VoxelMAE
+    baseline) in its DATA_PROCESSOR."""
     steps = dataset_cfg.get("DATA_PROCESSOR", None) if isinstance(dataset_cfg, dict) else None
-    return any(isinstance(step, dict) and step.get("NAME") == "bev_mae_masking" for step in steps or [])
+    return any(isinstance(step, dict) and step.get("NAME") in MASKING_STEPS for step in steps or [])
 
 
 def label_free_data_config(dataset_cfg, logger=None):
@@ -202,6 +211,7 @@ def _dataset_init(self, dataset_cfg=None, class_names=None, training=True, root_
                            root_path=root_path, logger=logger)
     if label_free:
         self._bevmae_label_free = True
+        sample_identity.attach(self, dataset_cfg)
 
 
 def _prepare_data(self, data_dict):
@@ -236,7 +246,11 @@ def label_free_prepare_data(dataset, data_dict):
 
     if data_dict.get("points", None) is not None:
         data_dict = dataset.point_feature_encoder.forward(data_dict)
+    key = sample_identity.current_key(dataset)
+    if key is not None:  # the masking steps draw from the sample's own stream
+        data_dict[RNG_KEY] = key
     data_dict = dataset.data_processor.forward(data_dict=data_dict)
+    data_dict.pop(RNG_KEY, None)
     data_dict.pop("gt_names", None)
     return data_dict
 
@@ -245,18 +259,20 @@ def _collate_batch(batch_list, _unused=False):
     """OpenPCDet's collate for every stock key; the bev_mae_masking outputs with the project's collate rules."""
     from ..datasets.dataset import collate_batch as bevmae_collate
     from ..processor.bev_masking import MASK_OUTPUT_KEYS
+    from ..processor.voxel_masking import VOXEL_MASK_OUTPUT_KEYS
 
     ours, rest = [], []
     for sample in batch_list:
-        mine = {key: sample[key] for key in MASK_OUTPUT_KEYS if key in sample}
+        mine = {key: sample[key] for key in MASK_OUTPUT_KEYS + VOXEL_MASK_OUTPUT_KEYS if key in sample}
         ours.append(mine)
         rest.append({k: v for k, v in sample.items() if k not in mine} if mine else sample)
     ret = _ORIGINALS["collate_batch"](rest, _unused)
     if any(ours):
-        incomplete = [i for i, mine in enumerate(ours) if len(mine) != len(MASK_OUTPUT_KEYS)]
+        wanted = MASK_OUTPUT_KEYS if any(k in ours[0] for k in MASK_OUTPUT_KEYS) else VOXEL_MASK_OUTPUT_KEYS
+        incomplete = [i for i, mine in enumerate(ours) if set(mine) != set(wanted)]
         if incomplete:
-            raise ValueError(f"collate: samples {incomplete} of the batch lack some of {list(MASK_OUTPUT_KEYS)}; "
-                             "every sample must go through the same bev_mae_masking step")
+            raise ValueError(f"collate: samples {incomplete} of the batch lack some of {list(wanted)}; "
+                             "every sample must go through the same masking step")
         extra = bevmae_collate(ours)
         extra.pop("batch_size", None)
         ret.update(extra)

@@ -1,0 +1,102 @@
+"""Masks under OpenPCDet's own build_dataloader (no fixed seed, 2 forked workers): the bridge hands the masking
+steps the sample's identity (DATA_CONFIG.SEED, epoch, index), so each sample's mask is the one its own stream
+draws, whichever worker serves it, repeats under the seed and changes with the epoch. For the BEV step the
+reference is the mask drawn from the sample's own voxels with the stream seeded by (seed, epoch, index, mask);
+for the voxel step of the VoxelMAE baseline, a one-process run (workers 0)."""
+import logging
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pcdet")
+
+from pcdet_bevmae.compat import openpcdet, sample_identity  # noqa: E402
+
+if not openpcdet.available():
+    pytest.skip(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}", allow_module_level=True)
+
+from pcdet.datasets import build_dataloader  # noqa: E402
+from pcdet.datasets.processor.data_processor import DataProcessor  # noqa: E402
+
+from pcdet_bevmae.demo import write_waymo_processed  # noqa: E402
+from pcdet_bevmae.processor.bev_masking import draw_bev_mask  # noqa: E402
+from pcdet_bevmae.processor.sample_rng import STREAM_MASK  # noqa: E402
+from pcdet_bevmae.processor.voxel_masking import voxel_mae_masking  # noqa: E402
+from test_openpcdet_bridge import REPO, TINY_RANGE, opc_cfg  # noqa: E402
+
+CONFIGS = {"bev": "cfgs/waymo/bevmae_pretrain.yaml", "voxel": "cfgs/waymo/ablations/masking_voxel.yaml"}
+MASK_KEY = {"bev": "bev_mask_cells", "voxel": "voxel_mask_coords"}
+EPOCHS = 2
+
+
+@pytest.fixture(scope="module")
+def waymo_scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("waymo_masks")
+    write_waymo_processed(root, num_sequences=2, frames_per_sequence=3, seed=3, with_annos=False, num_beams=16,
+                          azimuth_steps=256, progress=False)
+    return root
+
+
+def masking_cfg(kind, root):
+    """The shipped config on a tiny range, without OpenPCDet's augmentation and point shuffle (they draw from
+    numpy's global state, which is OpenPCDet's affair), so a sample's voxels do not depend on who serves it."""
+    cfg = opc_cfg(CONFIGS[kind], REPO, ["DATA_CONFIG.DATA_PATH", str(root), "DATA_CONFIG.POINT_CLOUD_RANGE",
+                                        TINY_RANGE, "DATA_CONFIG.SAMPLED_INTERVAL", "train:1,test:1"])
+    cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST = []
+    for step in cfg.DATA_CONFIG.DATA_PROCESSOR:
+        if step.NAME == "shuffle_points":
+            step.SHUFFLE_ENABLED = {"train": False, "test": False}
+    return cfg
+
+
+def masks_per_epoch(cfg, kind, workers):
+    """[{frame_id: (mask, batch)}] per epoch, from OpenPCDet's loader (batch 1, shuffled, seed None)."""
+    dataset, loader, sampler = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
+                                                workers=workers, training=True,
+                                                logger=logging.getLogger("bridge.masks"))
+    assert sampler is None and dataset._bevmae_label_free
+    epochs = []
+    for epoch in range(EPOCHS):
+        sample_identity.set_epoch(dataset, epoch)
+        epochs.append({batch["frame_id"][0]: (batch[MASK_KEY[kind]], batch) for batch in loader})
+    return dataset, epochs
+
+
+def test_the_voxel_masking_step_is_registered_in_openpcdet():
+    assert DataProcessor.voxel_mae_masking is voxel_mae_masking
+
+
+def test_bev_masks_follow_each_samples_stream_whoever_serves_it(waymo_scans):
+    cfg = masking_cfg("bev", waymo_scans)
+    dataset, epochs = masks_per_epoch(cfg, "bev", workers=2)
+    step = next(s for s in cfg.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    index_of = {info["frame_id"]: i for i, info in enumerate(dataset.infos)}
+    assert sorted(epochs[0]) == sorted(index_of)
+    for epoch, masks in enumerate(epochs):
+        for frame_id, (cells, batch) in masks.items():
+            rng = np.random.default_rng([0, epoch, index_of[frame_id], STREAM_MASK])
+            want = draw_bev_mask(batch["voxel_coords"][:, 1:], batch["voxel_num_points"], batch["points"][:, 1:],
+                                 rng, float(step.MASK_RATIO), int(step.BEV_STRIDE), dataset.voxel_size,
+                                 dataset.point_cloud_range)
+            np.testing.assert_array_equal(cells[:, 1:], want["bev_mask_cells"], err_msg=f"{frame_id} {epoch}")
+    assert any(not np.array_equal(epochs[0][f][0], epochs[1][f][0]) for f in epochs[0])
+
+
+def test_voxel_masks_with_two_workers_equal_one_process_and_repeat(waymo_scans):
+    cfg = masking_cfg("voxel", waymo_scans)
+    _, reference = masks_per_epoch(cfg, "voxel", workers=0)
+    _, served = masks_per_epoch(cfg, "voxel", workers=2)
+    for epoch in range(EPOCHS):
+        assert sorted(served[epoch]) == sorted(reference[epoch])
+        for frame_id, (coords, _) in reference[epoch].items():
+            assert len(coords) > 0
+            np.testing.assert_array_equal(served[epoch][frame_id][0], coords, err_msg=f"{frame_id} {epoch}")
+    assert any(not np.array_equal(reference[0][f][0], reference[1][f][0]) for f in reference[0])
+
+
+def test_another_seed_gives_other_masks(waymo_scans):
+    cfg = masking_cfg("voxel", waymo_scans)
+    _, base = masks_per_epoch(cfg, "voxel", workers=0)
+    cfg.DATA_CONFIG.SEED = 1
+    _, other = masks_per_epoch(cfg, "voxel", workers=0)
+    assert any(not np.array_equal(base[0][f][0], other[0][f][0]) for f in base[0])
