@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from pcdet_bevmae.demo import write_folder
-from pcdet_bevmae.engine.trainer import INJECT_NAN_ENV
+from train_hooks import hooks
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
@@ -30,10 +30,8 @@ def dist_cmd(out_dir, data, epochs=1):
 
 
 def launch(cmd, inject=None, timeout=240):
-    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1",
-               PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
-    if inject:
-        env[INJECT_NAN_ENV] = inject
+    env = hooks.env(dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1",
+                         PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}"), nan_loss=inject)
     start = time.time()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     return proc.returncode, proc.stdout + proc.stderr, time.time() - start

@@ -5,7 +5,6 @@ failed batch, a non-finite loss, too many bad scans. One rank skipping a step or
 enter the gradient all-reduce would pair the following collectives wrongly and hang the job.
 """
 import math
-import os
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -19,9 +18,6 @@ from .optimization import current_lr, scheduler_for_epoch
 
 MAX_NONFINITE_IN_A_ROW = 5
 _HOST_KEYS = {"frame_id", "metadata", "bad_samples", "batch_size"}
-# Test-only fault injection, off unless set: "RANK:ITER[,RANK:ITER...]" makes that rank's loss NaN at those
-# (0-based, whole-run) iterations.
-INJECT_NAN_ENV = "PCDET_BEVMAE_INJECT_NAN_LOSS"
 
 
 class TrainingError(RuntimeError):
@@ -40,18 +36,6 @@ def load_data_to_device(batch_dict, device, float_dtype=torch.float32):
             tensor = tensor.to(float_dtype)
         out[key] = tensor.to(device, non_blocking=True)
     return out
-
-
-def _rank():
-    return torch.distributed.get_rank() if is_distributed() else 0
-
-
-def injected_nan_iterations(rank):
-    spec = os.environ.get(INJECT_NAN_ENV, "").strip()
-    if not spec:
-        return set()
-    pairs = [item.split(":") for item in spec.split(",")]
-    return {int(it) for r, it in pairs if int(r) == rank}
 
 
 class BadSampleMonitor:
@@ -155,7 +139,6 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
     model.train()
     device_type = torch.device(device).type
     autocast = torch.autocast(device_type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
-    inject = injected_nan_iterations(_rank())
     picture = picture if rank == 0 else None
     stats = stats if stats is not None else {"steps": 0, "skipped": [], "in_a_row": 0}
     losses = []
@@ -175,8 +158,6 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
         with autocast, capture:
             ret_dict, tb_dict, _ = model(batch)
             loss = ret_dict["loss"].mean()
-        if accumulated_iter in inject:
-            loss = loss * float("nan")
         bad_ranks = flagged_ranks(not bool(torch.isfinite(loss)), device)
         if bad_ranks:
             _skip_step(stats, logger, epoch, accumulated_iter, bad_ranks)
@@ -233,6 +214,7 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
             if trained % ckpt_save_interval == 0 or trained == total_epochs:
                 prune_checkpoints(ckpt_dir, max_ckpt_save_num)
                 path = ckpt_dir / f"checkpoint_epoch_{trained}.pth"
-                save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter, cfg=cfg), path)
+                save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter, cfg=cfg, scaler=scaler),
+                                path)
                 logger.info(f"saved {path}")
     return epoch_means, first_loss, stats
