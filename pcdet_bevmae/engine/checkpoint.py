@@ -52,10 +52,10 @@ def _plain(obj, where):
     raise TypeError(f"{where}: {type(obj).__name__} cannot be stored in a weights-only checkpoint")
 
 
-def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None):
+def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None, scaler=None):
     """OpenPCDet's checkpoint layout (epoch, it, model_state, optimizer_state, version) plus what made it
     (`provenance.PROVENANCE_KEYS`: the resolved `cfg` as a plain dict, its used_feature_list, the encoder class,
-    the package version)."""
+    the package version), and `scaler_state`, the GradScaler's state, when the run has one (fp16 AMP)."""
     model = unwrap_model(model)
     state = {
         "epoch": None if epoch is None else int(epoch),
@@ -65,6 +65,8 @@ def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None):
         "version": "pcdet_bevmae+" + __version__,
     }
     state.update(provenance(cfg, model))
+    if scaler is not None:
+        state["scaler_state"] = _plain(scaler.state_dict(), "scaler_state")
     return state
 
 

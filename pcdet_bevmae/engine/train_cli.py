@@ -202,9 +202,9 @@ def build(args, run):
     return dataset, loader, sampler, model, optimizer, scaler
 
 
-def resume(args, run, model, optimizer):
+def resume(args, run, model, optimizer, scaler=None):
     """(start epoch, start iteration): the pre-trained weights, then the checkpoint of --ckpt or the newest
-    readable one of the run's ckpt/ folder, if any."""
+    readable one of the run's ckpt/ folder, if any (weights, optimizer and, with fp16 AMP, GradScaler state)."""
     if args.pretrained_model:
         load_pretrained(model, args.pretrained_model, logger=run.logger)
     if args.ckpt:
@@ -216,6 +216,11 @@ def resume(args, run, model, optimizer):
     load_model_state(model, state["model_state"], strict=True, logger=run.logger)
     if state.get("optimizer_state") is not None:
         optimizer.load_state_dict(state["optimizer_state"])
+    if scaler is not None and state.get("scaler_state") is not None:
+        scaler.load_state_dict(state["scaler_state"])
+    elif scaler is not None:
+        run.logger.warning(f"{path} holds no GradScaler state: the loss scale starts again from "
+                           "OPTIMIZATION.LOSS_SCALE_FP16")
     start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
     run.logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
     return start_epoch, start_iter
@@ -285,7 +290,7 @@ def main(argv=None):
     args, cfg = load_training_config(build_parser(), argv)
     run = set_up(args, cfg)
     _, loader, sampler, model, optimizer, scaler = build(args, run)
-    start_epoch, start_iter = resume(args, run, model, optimizer)
+    start_epoch, start_iter = resume(args, run, model, optimizer, scaler)
     model = wrap_distributed(model, run.device)
     return train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter)
 
