@@ -1,7 +1,7 @@
 """BEVMAE's multi-rank loss scale, exactly: two gloo ranks with unequal masked-cell counts (3 and 9 cells) take,
 through DDP's gradient averaging, the gradients of one process over the union of their cells, to 1e-10 in
 float64. Without `_cross_rank_scale` the ranks' per-cell means would be averaged with equal weights, and the
-gradients differ by far more than that (tests/test_cross_rank_scale.py was checked against that mutation)."""
+gradients differ by far more than that."""
 import os
 
 import torch
