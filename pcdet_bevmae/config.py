@@ -62,11 +62,15 @@ def _load_yaml(path):
         with open(path, "r") as f:
             content = yaml.safe_load(f)
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ConfigError(f"{path}: not valid YAML{where}: {problem}; fix the file there") from err
     if content is None:
         return {}
     if not isinstance(content, dict):
-        raise ConfigError(f"{path}: a config must be a mapping at the top level, got {type(content).__name__}")
+        raise ConfigError(f"{path}: a config must be a mapping at the top level (KEY: value lines), got "
+                          f"{type(content).__name__}; write it as one")
     return content
 
 

@@ -106,8 +106,9 @@ class NuScenesDataset(PretrainDataset):
                 with open(path, "rb") as f:
                     loaded = pickle.load(f)
             except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError) as err:
-                raise ValueError(f"{path}: unreadable info file ({type(err).__name__}: {err}); re-create it") \
-                    from err
+                raise ValueError(f"{path}: unreadable info file ({type(err).__name__}: {err}); re-create it with "
+                                 f"`python tools/create_infos.py nuscenes --root {self.root_path} --version "
+                                 f"{self.version}`") from err
             if not isinstance(loaded, list) or (loaded and "lidar_path" not in loaded[0]):
                 raise ValueError(f"{path}: not a list of nuScenes infos (no 'lidar_path'); re-create it")
             infos.extend(loaded)

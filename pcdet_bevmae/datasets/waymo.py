@@ -52,7 +52,9 @@ class WaymoDataset(PretrainDataset):
                 with open(pkl, "rb") as f:
                     infos.extend(pickle.load(f))
             except (OSError, pickle.UnpicklingError, EOFError) as err:
-                raise ValueError(f"{pkl}: unreadable info file ({err}); re-create it") from err
+                raise ValueError(f"{pkl}: unreadable info file ({type(err).__name__}: {err}); re-create it with "
+                                 f"`python tools/create_infos.py waymo --raw RAW --out {self.root_path}` (a sequence "
+                                 "whose info file does not load is converted again)") from err
         if missing and self.logger is not None:
             self.logger.warning(f"{len(missing)} sequences listed but not processed, e.g. {missing[:3]}")
         return infos
