@@ -82,6 +82,21 @@ def test_bev_masks_follow_each_samples_stream_whoever_serves_it(waymo_scans):
     assert any(not np.array_equal(epochs[0][f][0], epochs[1][f][0]) for f in epochs[0])
 
 
+def test_merged_epochs_take_the_epoch_from_the_index(waymo_scans):
+    """OpenPCDet's merge_all_iters_to_one_epoch: one long epoch whose index // frames is the epoch."""
+    cfg = masking_cfg("bev", waymo_scans)
+    _, reference = masks_per_epoch(cfg, "bev", workers=0)
+    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                          training=True, logger=logging.getLogger("bridge.masks"),
+                                          merge_all_iters_to_one_epoch=True, total_epochs=EPOCHS)
+    frames = len(dataset.infos)
+    assert len(dataset) == EPOCHS * frames
+    for index in (0, frames - 1, frames, 2 * frames - 1):
+        sample = loader.collate_fn([dataset[index]])
+        want = reference[index // frames][sample["frame_id"][0]][0]
+        np.testing.assert_array_equal(sample["bev_mask_cells"], want, err_msg=str(index))
+
+
 def test_voxel_masks_with_two_workers_equal_one_process_and_repeat(waymo_scans):
     cfg = masking_cfg("voxel", waymo_scans)
     _, reference = masks_per_epoch(cfg, "voxel", workers=0)

@@ -8,16 +8,17 @@ to a stock OpenPCDet (master, 0.6) without editing its files, so that OpenPCDet'
 |---|---|
 | `BEVMAE` detector: OpenPCDet's own VFE / encoder / map-to-BEV classes from its registries, plus our decoder | `pcdet.models.detectors.__all__['BEVMAE']` |
 | `PointTokenVFE` | `pcdet.models.backbones_3d.vfe.__all__` |
-| the `bev_mae_masking` step (our module-level function, so its partial pickles into spawn-started workers) | `DataProcessor.bev_mae_masking` |
+| the `bev_mae_masking` and `voxel_mae_masking` steps (module-level functions: their partials pickle into spawn-started workers) | `DataProcessor.bev_mae_masking`, `.voxel_mae_masking` |
+| the sample's identity (seed, epoch, index) for the masking streams (`sample_identity.py`) | the dataset class's `__getitem__`, for BEV-MAE data configs |
 | collate of the masking outputs, around the stock collate | `DatasetTemplate.collate_batch` |
 | label-free pre-training: no gt assert, no empty-box resampling, gt_sampling and CBGS off | `DatasetTemplate.__init__` / `prepare_data` |
 
-The three `DatasetTemplate` methods are the only stock code replaced, and only because OpenPCDet has no
-registry for them: every dataset class (Waymo, nuScenes, a user's own) inherits them, and pre-training must
+The three `DatasetTemplate` methods, and the `__getitem__` of a dataset class once it is built from a BEV-MAE
+config, are the only stock code replaced, and only because OpenPCDet has no registry for them: every dataset class (Waymo, nuScenes, a user's own) inherits them, and pre-training must
 reach all of them. Stock `prepare_data` asserts boxes and re-samples a frame with none (a label-free scan has
 none), `__init__` builds gt_sampling and CBGS from labels, and the stock collate stacks every key, which the
 ragged masking outputs (per-sample cell lists) are not. Each wrapper calls the stock method unchanged unless
-the data config is a BEV-MAE one, i.e. its DATA_PROCESSOR lists `bev_mae_masking`; so every other config (every
+the data config is a BEV-MAE one, i.e. its DATA_PROCESSOR lists a masking step; so every other config (every
 stock detector) takes OpenPCDet's own code paths, and its batches are identical with and without
 `import pcdet_bevmae` (tests/test_openpcdet_stock_batches.py, tests/test_openpcdet_pipeline.py). Without `pcdet`
 nothing is registered and nothing fails; if `pcdet` is there but does not import (e.g. CUDA ops not built), a

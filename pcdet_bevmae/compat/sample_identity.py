@@ -3,9 +3,10 @@
 Under `tools/train.py` every sample draws from streams seeded by (seed, epoch, index) (processor/sample_rng.py).
 A stock OpenPCDet dataset hands its DataProcessor only a data dict, so for a BEV-MAE data config the bridge
 records the identity around the dataset's `__getitem__`: the seed is DATA_CONFIG.SEED, the index is the one the
-DataLoader asks for, and the epoch is an `(epoch, index)` pair's (the project's samplers yield those) or the one
-last given to `set_epoch`. The masks then depend on neither the DataLoader workers nor the ranks, repeat under
-the same seed and differ across epochs, as under `tools/train.py`.
+DataLoader asks for, and the epoch is an `(epoch, index)` pair's (the project's samplers yield those), index //
+frames under OpenPCDet's `--merge_all_iters_to_one_epoch`, or else the one last given to `set_epoch` (OpenPCDet's
+`train_model` tells a dataset no epoch: without a call, every epoch draws epoch 0's masks). The masks then depend
+on neither the DataLoader workers nor the ranks and repeat under the same seed, as under `tools/train.py`.
 
 A spawn-started worker unpickles the dataset into a fresh interpreter: unpickling its `SampleIdentity` wraps
 the dataset class's `__getitem__` there too.
@@ -55,6 +56,14 @@ def current_key(dataset):
     return None if identity is None else identity.current_key
 
 
+def _epoch_and_frame(dataset, epoch, index):
+    """OpenPCDet's merge_all_iters_to_one_epoch runs every epoch as one: index // frames is then the epoch."""
+    infos = getattr(dataset, "infos", None)
+    if getattr(dataset, "_merge_all_iters_to_one_epoch", False) and infos:
+        return epoch + index // len(infos), index % len(infos)
+    return epoch, index
+
+
 def wrap_getitem(cls):
     """Idempotent: `cls.__getitem__` records the sample's key while it runs; datasets without an identity (every
     stock config) go straight to the original."""
@@ -69,7 +78,7 @@ def wrap_getitem(cls):
         epoch, index = index if isinstance(index, tuple) else (identity.epoch, index)
         if identity.current_key is not None:  # a wrapped subclass method calling this one: its key stands
             return original(self, index)
-        identity.current_key = make_rng_key(identity.seed, epoch, index)
+        identity.current_key = make_rng_key(identity.seed, *_epoch_and_frame(self, epoch, index))
         try:
             return original(self, index)
         finally:
