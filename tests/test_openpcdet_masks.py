@@ -49,12 +49,14 @@ def masking_cfg(kind, root):
     return cfg
 
 
-def masks_per_epoch(cfg, kind, workers):
+def masks_per_epoch(cfg, kind, workers, start_method=None):
     """[{frame_id: (mask, batch)}] per epoch, from OpenPCDet's loader (batch 1, shuffled, seed None)."""
     dataset, loader, sampler = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
                                                 workers=workers, training=True,
                                                 logger=logging.getLogger("bridge.masks"))
     assert sampler is None and dataset._bevmae_label_free
+    if start_method is not None:  # spawn: as under OpenPCDet's init_dist_pytorch
+        loader.multiprocessing_context = start_method
     epochs = []
     for epoch in range(EPOCHS):
         sample_identity.set_epoch(dataset, epoch)
@@ -97,10 +99,12 @@ def test_merged_epochs_take_the_epoch_from_the_index(waymo_scans):
         np.testing.assert_array_equal(sample["bev_mask_cells"], want, err_msg=str(index))
 
 
-def test_voxel_masks_with_two_workers_equal_one_process_and_repeat(waymo_scans):
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_voxel_masks_with_two_workers_equal_one_process_and_repeat(waymo_scans, start_method):
+    """Spawn-started workers unpickle the dataset in a fresh interpreter: the identity comes along."""
     cfg = masking_cfg("voxel", waymo_scans)
     _, reference = masks_per_epoch(cfg, "voxel", workers=0)
-    _, served = masks_per_epoch(cfg, "voxel", workers=2)
+    _, served = masks_per_epoch(cfg, "voxel", workers=2, start_method=start_method)
     for epoch in range(EPOCHS):
         assert sorted(served[epoch]) == sorted(reference[epoch])
         for frame_id, (coords, _) in reference[epoch].items():
