@@ -60,3 +60,12 @@ def test_the_tool_prints_the_windows(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "1-5: 18.0000" in proc.stdout and "16-20: 3.0000" in proc.stdout
     assert "last window / the one before: 0.375" in proc.stdout   # 3 / 8
+
+
+def test_the_tool_reads_the_fine_tuning_loss_of_a_probe_json(tmp_path):
+    path = tmp_path / "sweep.json"
+    path.write_text('{"runs": [{"init": "random", "train_frames": 8, "seed": 3, "loss_curve": [4, 3, 2, 1]}]}')
+    proc = subprocess.run([sys.executable, str(REPO / "tools" / "loss_curve.py"), str(path), "--windows", "2"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "random frames 8 seed 3: 4 iterations" in proc.stdout and "1-2: 3.5000  3-4: 1.5000" in proc.stdout
