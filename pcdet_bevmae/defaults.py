@@ -6,7 +6,7 @@ Masking step (an entry of DATA_CONFIG.DATA_PROCESSOR, after transform_points_to_
     MASK_RATIO: 0.7               fraction of each sample's non-empty BEV cells that is masked, in (0, 1)
     BEV_STRIDE: 8                 fine voxels per BEV cell side; must equal the encoder's BEV stride (8)
     CELL_SIZE: [0.8, 0.8]         optional; if given it must equal BEV_STRIDE * VOXEL_SIZE[:2]
-    COORD_TARGET: normalized      the Chamfer target of a masked point, its offset (dx, dy, dz) to the cell centre
+    COORD_TARGET: isotropic       the Chamfer target of a masked point, its offset (dx, dy, dz) to the cell centre
                                   (z: the middle of the range's height) divided per axis by
                                     normalized:  (cell_x, cell_y, range_z)  the paper's and the official code's recipe;
                                                  squashes height range_z / cell_x times (demo 3.75, Waymo 7.5,
@@ -56,7 +56,7 @@ MODEL (NAME: BEVMAE):
     DECODER.WINDOW_SIZE: 8        transformer: cells per side of an attention window
     DECODER.NUM_HEADS: 8          transformer: attention heads; must divide NUM_BEV_FEATURES
     DECODER.MLP_RATIO: 4.0        transformer: MLP hidden width / NUM_BEV_FEATURES
-    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 1.0   weights of the Chamfer and density terms; 0 switches a term off
+    LOSS.W_COORD: 1.0, LOSS.W_DENSITY: 0.0   weights of the Chamfer and density terms; 0 switches a term off
                                   (its head is not built, its loss not computed); not both 0
 
 OPTIMIZATION (besides OpenPCDet's keys):
@@ -87,7 +87,7 @@ COORD_TARGETS = ("normalized", "isotropic", "absolute")
 DENSITY_TARGETS = ("occupied_volume", "official", "num_points")
 MASKING_STEPS = {"BEVMAE": "bev_mae_masking", "VoxelMAE": "voxel_mae_masking"}
 
-MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "BEV_STRIDE": 8, "COORD_TARGET": "normalized",
+MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "BEV_STRIDE": 8, "COORD_TARGET": "isotropic",
                     "DENSITY_TARGET": "occupied_volume"}
 MASKING_KEYS = set(MASKING_DEFAULTS) | {"NAME", "CELL_SIZE"}
 VFE_DEFAULTS = {"POINT_TOKEN": True}
@@ -98,7 +98,7 @@ TRANSFORMER_DEFAULTS = {"WINDOW_SIZE": 8, "NUM_HEADS": 8, "MLP_RATIO": 4.0}
 VOXEL_MASKING_DEFAULTS = {"MASK_RATIO": 0.7, "COORD_TARGET": "normalized"}
 VOXEL_MASKING_KEYS = set(VOXEL_MASKING_DEFAULTS) | {"NAME"}
 VOXEL_DECODER_DEFAULTS = {"NAME": "VoxelMAEDecoder", "TYPE": "sparse_inverse", "NUM_PRED_POINTS": 5}
-LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 1.0}
+LOSS_DEFAULTS = {"W_COORD": 1.0, "W_DENSITY": 0.0}
 AMP_DEFAULTS = {"USE_AMP": False, "AMP_DTYPE": "auto", "LOSS_SCALE_FP16": 2.0 ** 16}
 AMP_DTYPE_NAMES = ("auto", "float16", "bfloat16")
 PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}

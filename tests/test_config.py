@@ -146,7 +146,7 @@ def test_waymo_cfg_values_match_openpcdet_and_the_recipe(monkeypatch):
     assert grid.tolist() == [1504, 1504, 40]
     mask = steps["bev_mae_masking"]
     assert mask.MASK_RATIO == 0.7 and mask.BEV_STRIDE == 8
-    assert mask.COORD_TARGET == "normalized" and mask.DENSITY_TARGET == "occupied_volume"
+    assert mask.COORD_TARGET == "isotropic" and mask.DENSITY_TARGET == "occupied_volume"
 
     aug = data.DATA_AUGMENTOR
     assert "gt_sampling" in aug.DISABLE_AUG_LIST

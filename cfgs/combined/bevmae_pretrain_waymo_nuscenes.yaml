@@ -53,7 +53,7 @@ DATA_CONFIG:
           MASK_RATIO: 0.7
           BEV_STRIDE: 8
           CELL_SIZE: [0.8, 0.8]
-          COORD_TARGET: normalized
+          COORD_TARGET: isotropic   # chosen by docs/transfer_study.md; the paper's normalized squashes height
           DENSITY_TARGET: occupied_volume
 
 MODEL:
@@ -78,7 +78,7 @@ MODEL:
 
     LOSS:
         W_COORD: 1.0
-        W_DENSITY: 1.0
+        W_DENSITY: 0.0   # no density term, chosen by docs/transfer_study.md; the paper's: 1.0
 
 OPTIMIZATION:
     BATCH_SIZE_PER_GPU: 4

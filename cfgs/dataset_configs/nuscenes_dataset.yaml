@@ -68,5 +68,5 @@ DATA_PROCESSOR:
       MASK_RATIO: 0.7
       BEV_STRIDE: 8
       CELL_SIZE: [0.8, 0.8]
-      COORD_TARGET: normalized
+      COORD_TARGET: isotropic   # chosen by docs/transfer_study.md; the paper's normalized squashes height
       DENSITY_TARGET: occupied_volume

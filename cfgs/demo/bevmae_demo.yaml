@@ -1,6 +1,7 @@
 # A CPU-sized BEV-MAE run on the generated demo scenes (`python tools/make_demo_data.py`).
 # Same model as cfgs/waymo/bevmae_pretrain.yaml, on a +-25.6 m range with 0.2 m voxels (1.6 m cells),
-# every frame used, and a higher learning rate for the short schedule.
+# every frame used, and a higher learning rate for the short schedule. The reconstruction target is the transfer
+# study's choice (isotropic offsets, no density term); cfgs/demo/bevmae_demo_paper.yaml is the paper's.
 # Written out in full (one _BASE_CONFIG_ level) so that OpenPCDet's cfg_from_yaml_file loads it too.
 CLASS_NAMES: ['Vehicle', 'Pedestrian', 'Cyclist']
 
@@ -34,7 +35,7 @@ DATA_CONFIG:
           MASK_RATIO: 0.7
           BEV_STRIDE: 8
           CELL_SIZE: [1.6, 1.6]
-          COORD_TARGET: normalized
+          COORD_TARGET: isotropic   # chosen by docs/transfer_study.md; the paper's normalized squashes height
           DENSITY_TARGET: occupied_volume
 
 MODEL:
@@ -59,7 +60,7 @@ MODEL:
 
     LOSS:
         W_COORD: 1.0
-        W_DENSITY: 1.0
+        W_DENSITY: 0.0   # no density term, chosen by docs/transfer_study.md; the paper's: 1.0
 
 OPTIMIZATION:
     BATCH_SIZE_PER_GPU: 2

@@ -28,7 +28,7 @@ MODEL:
 
     LOSS:
         W_COORD: 1.0
-        W_DENSITY: 1.0
+        W_DENSITY: 0.0   # no density term, chosen by docs/transfer_study.md; the paper's: 1.0
 
 OPTIMIZATION:
     BATCH_SIZE_PER_GPU: 4

@@ -262,6 +262,13 @@ def ablation_table(records, variants, seeds):
         summary["comparisons"].append({"comparison": label, "a": a, "b": b, "paper": [pa, pb, note],
                                        "here": [dm, dsd, dlo, dhi], "agrees": bool(agree),
                                        "interval_excludes_zero": bool(sure)})
+    first = variants[0] if variants else None
+    for name in variants[1:]:
+        dm, dsd, dlo, dhi = paired_interval(values[name], values[first])
+        wins = sum(x > y for x, y in zip(values[name], values[first]))
+        lines.append(f"{name + ' - ' + first:<42s}  {'':>20s}  {_fmt_ci(dm, dlo, dhi):>26s}  wins {wins}/{len(seeds)}")
+        summary["comparisons"].append({"comparison": f"{name} - {first}", "a": name, "b": first,
+                                       "here": [dm, dsd, dlo, dhi], "wins": wins})
     lines.append(f"probe_map after fine-tuning, mean ± sd over seeds {list(seeds)}; differences paired by seed with "
                  "95 % t-intervals; paper: Waymo L2 mAP at 20 % of the labels (Tables 4, 6, 7; 90 % against its 80 % "
                  "row)")
