@@ -3,8 +3,12 @@ per-class feature contrast."""
 import numpy as np
 import torch
 
+from conftest import REPO
 from pcdet_bevmae.probe.diagnose import class_contrast, compare_stats, reestimate, set_stats
 from pcdet_bevmae.probe.targets import Targets
+from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401  (fixture)
+
+DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
 
 
 class BatchBN(torch.nn.Module):
@@ -66,3 +70,32 @@ def test_class_contrast_by_hand():
     (c0, n0), (c1, n1) = class_contrast(maps, targets, 2)
     assert (n0, n1) == (1, 1)
     np.testing.assert_allclose([c0, c1], [np.sqrt(12.5) / occupied, 1 / occupied], rtol=1e-12)
+
+
+def test_diagnose_end_to_end_finds_a_shifted_statistic(tiny_scenes, tmp_path, one_thread):  # noqa: F811
+    """A checkpoint whose first BatchNorm's running mean is moved by 50 (running var 1): the report's shift of that
+    layer is 50 / sqrt(1 + eps) away from the re-estimated mean, for masked and unmasked frames alike."""
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.probe import cli, finetune
+
+    from pcdet_bevmae.datasets.waymo import WaymoDataset
+
+    cfg = _demo_cfg(tiny_scenes)
+
+    model = finetune.build_probe_model(cfg, WaymoDataset(cfg.DATA_CONFIG, None, training=False,
+                                                         root_path=str(tiny_scenes)), seed=5)
+    bn = model.backbone_3d.conv_input[1]
+    with torch.no_grad():
+        bn.running_mean.fill_(50.0)
+        bn.running_var.fill_(1.0)
+    ckpt = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(model), ckpt)
+    report = cli.main(["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--ckpt", str(ckpt), "--diagnose",
+                       "--json", str(tmp_path / "diag.json"), "--set", "DATA_CONFIG.POINT_CLOUD_RANGE",
+                       str(PROBE_RANGE)])
+    row = report["layers"].index("VoxelResBackBone8x.conv_input.1")
+    for key in ("masked", "unmasked"):
+        shift, _ = report[key][row]
+        assert 45 < shift < 55, (key, shift)      # the re-estimated means are within a few units of 0
+    assert set(report["contrast"]) == {"pretrained", "random"}
+    assert all(len(v) == 3 for v in report["contrast"].values())

@@ -28,6 +28,9 @@ class _MaskedFrames:
     def __init__(self, cfg, frames):
         from ..datasets.waymo import WaymoDataset
 
+        if frames.kind != "waymo":
+            raise ProbeError("--diagnose reads processed-Waymo layouts (also the demo scenes) only")
+
         data_cfg = probe_data_config(cfg.DATA_CONFIG, frames.dataset.dataset_cfg.DATA_PATH)
         data_cfg.DATA_PROCESSOR = copy.deepcopy(cfg.DATA_CONFIG.DATA_PROCESSOR)
         for step in data_cfg.DATA_PROCESSOR:
@@ -132,9 +135,8 @@ def diagnose(cfg, setup, ckpt):
              f"{'layer':<44s} {'masked shift':>12s} {'var':>6s} {'unmasked shift':>14s} {'var':>6s}"]
     for name, (ms, mv), (us, uv) in zip(names, masked_rows, unmasked_rows):
         lines.append(f"{name:<44s} {ms:>12.3f} {mv:>6.2f} {us:>14.3f} {uv:>6.2f}")
-    mean = lambda rows, i: float(np.mean([r[i] for r in rows]))  # noqa: E731
-    lines.append(f"{'mean over layers':<44s} {mean(masked_rows, 0):>12.3f} {mean(masked_rows, 1):>6.2f} "
-                 f"{mean(unmasked_rows, 0):>14.3f} {mean(unmasked_rows, 1):>6.2f}")
+    (ms, mv), (us, uv) = np.mean(masked_rows, axis=0), np.mean(unmasked_rows, axis=0)
+    lines.append(f"{'mean over layers':<44s} {ms:>12.3f} {mv:>6.2f} {us:>14.3f} {uv:>6.2f}")
     set_stats(modules, unmasked_stats)
     contrast = {"pretrained": class_contrast(bev_maps(modules, unmasked), setup.train_targets, len(setup.class_names))}
     random_modules = build_encoder(cfg, setup.train.dataset, ckpt=None, seed=0)
