@@ -297,6 +297,7 @@ def stock_backbone_keys(layout, channels=5):
 
 @pytest.mark.parametrize("cfg_name,backbone,layout", [
     ("bevmae_pretrain", {}, "res_bias"),
+    ("bevmae_pretrain_paper", {}, "res_bias"),
     ("bevmae_pretrain", {"USE_BIAS": False}, "res_nobias"),
     ("bevmae_pretrain_voxelnet", {}, "plain"),
 ])
@@ -314,9 +315,11 @@ def test_bevmae_state_dict_prefixes(cfg_name, backbone, layout, tiny_cfg):
     assert not any(k.startswith("map_to_bev") for k in state)
     backbone_state = {k[len("backbone_3d."):]: tuple(v.shape) for k, v in state.items() if k.startswith("backbone_3d.")}
     assert backbone_state == stock_backbone_keys(layout)
-    # decoder: one 3x3 conv on the 256-channel BEV map + BN, then linear heads for 20 points and a density
+    # decoder: one 3x3 conv on the 256-channel BEV map + BN, then linear heads for 20 points and, when the density
+    # term is on (the paper's recipe; not the shipped default), a density
     decoder = {k: tuple(v.shape) for k, v in state.items() if k.startswith("bevmae_decoder.")}
-    assert (256, 256, 3, 3) in decoder.values() and (60, 256) in decoder.values() and (1, 256) in decoder.values()
+    assert (256, 256, 3, 3) in decoder.values() and (60, 256) in decoder.values()
+    assert ((1, 256) in decoder.values()) == (cfg.MODEL.LOSS.W_DENSITY > 0)
 
 
 def test_decoder_reads_the_masked_cells_of_the_bev_map(tiny_cfg, one_thread):

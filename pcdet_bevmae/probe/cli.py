@@ -91,6 +91,11 @@ def main(argv=None):
         return diagnose_main(args, cfg)
     if args.finetune or args.variant:
         return finetune_main(args, cfg, seeds)
+    return frozen_main(args, cfg, seeds)
+
+
+def frozen_main(args, cfg, seeds):
+    """The frozen probe (run.py): features once per encoder, a head per seed."""
     if args.train_frames is not None:
         try:
             args.train_frames = int(args.train_frames)
