@@ -217,7 +217,8 @@ def test_check_transfer_ok_for_each_target(ckpts, det_tree, ckpt, target, loaded
     code, text = run_check(ckpts[ckpt], det_tree[target])
     assert code == 0, text
     assert loaded in text and "vfe: 0/0" in text and "RESULT: OK" in text
-    assert "bevmae_decoder.* (10)" in text  # what the detector leaves out is listed
+    # what the detector leaves out is listed: the decoder's conv, BN (5) and point head (2); no density head by default
+    assert "bevmae_decoder.* (8)" in text
 
 
 def test_check_transfer_biases_into_bias_free_encoder_load_with_a_note(ckpts, det_tree):
@@ -307,7 +308,7 @@ def test_export_backbone_only(ckpts, tmp_path):
     assert all(torch.equal(v, source[k]) for k, v in state["model_state"].items())
     assert not [p for p in out.parent.iterdir() if p.name != "backbone.pth"]  # no temp file left
     text = "\n".join(lines)
-    assert "142 backbone_3d keys" in text and "left out 12 keys: global_step (1), vfe.* (1), bevmae_decoder.* (10)" in text
+    assert "142 backbone_3d keys" in text and "left out 10 keys: global_step (1), vfe.* (1), bevmae_decoder.* (8)" in text
 
 
 def test_export_keep_features_slices_first_layer_by_name(ckpts, tmp_path):
