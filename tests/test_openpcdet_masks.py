@@ -7,6 +7,7 @@ import logging
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("pcdet")
 
@@ -49,8 +50,9 @@ def masking_cfg(kind, root):
     return cfg
 
 
-def masks_per_epoch(cfg, kind, workers, start_method=None):
-    """[{frame_id: (mask, batch)}] per epoch, from OpenPCDet's loader (batch 1, shuffled, seed None)."""
+def masks_per_epoch(cfg, kind, workers, start_method=None, tell_epoch=True):
+    """[{frame_id: (mask, batch)}] per epoch, from OpenPCDet's loader (batch 1, shuffled, seed None); without
+    tell_epoch the epochs run as OpenPCDet's train_model runs them: a new iterator each, no epoch given."""
     dataset, loader, sampler = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False,
                                                 workers=workers, training=True,
                                                 logger=logging.getLogger("bridge.masks"))
@@ -59,7 +61,8 @@ def masks_per_epoch(cfg, kind, workers, start_method=None):
         loader.multiprocessing_context = start_method
     epochs = []
     for epoch in range(EPOCHS):
-        sample_identity.set_epoch(dataset, epoch)
+        if tell_epoch:
+            sample_identity.set_epoch(dataset, epoch)
         epochs.append({batch["frame_id"][0]: (batch[MASK_KEY[kind]], batch) for batch in loader})
     return dataset, epochs
 
@@ -68,13 +71,12 @@ def test_the_voxel_masking_step_is_registered_in_openpcdet():
     assert DataProcessor.voxel_mae_masking is voxel_mae_masking
 
 
-def test_bev_masks_follow_each_samples_stream_whoever_serves_it(waymo_scans):
-    cfg = masking_cfg("bev", waymo_scans)
-    dataset, epochs = masks_per_epoch(cfg, "bev", workers=2)
+def assert_masks_follow_the_streams(cfg, dataset, epochs):
+    """Each sample's BEV mask is the one drawn from its own voxels by the stream (seed 0, epoch, index, mask)."""
     step = next(s for s in cfg.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
     index_of = {info["frame_id"]: i for i, info in enumerate(dataset.infos)}
-    assert sorted(epochs[0]) == sorted(index_of)
     for epoch, masks in enumerate(epochs):
+        assert sorted(masks) == sorted(index_of)
         for frame_id, (cells, batch) in masks.items():
             rng = np.random.default_rng([0, epoch, index_of[frame_id], STREAM_MASK])
             want = draw_bev_mask(batch["voxel_coords"][:, 1:], batch["voxel_num_points"], batch["points"][:, 1:],
@@ -82,6 +84,45 @@ def test_bev_masks_follow_each_samples_stream_whoever_serves_it(waymo_scans):
                                  dataset.point_cloud_range)
             np.testing.assert_array_equal(cells[:, 1:], want["bev_mask_cells"], err_msg=f"{frame_id} {epoch}")
     assert any(not np.array_equal(epochs[0][f][0], epochs[1][f][0]) for f in epochs[0])
+
+
+def test_bev_masks_follow_each_samples_stream_whoever_serves_it(waymo_scans):
+    cfg = masking_cfg("bev", waymo_scans)
+    dataset, epochs = masks_per_epoch(cfg, "bev", workers=2)
+    assert_masks_follow_the_streams(cfg, dataset, epochs)
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_epochs_nobody_names_are_counted_from_the_samples_served(waymo_scans, workers):
+    """OpenPCDet's train_model: a new iterator an epoch, no set_epoch. Epoch 2 draws epoch 2's masks, not 0's."""
+    cfg = masking_cfg("bev", waymo_scans)
+    dataset, epochs = masks_per_epoch(cfg, "bev", workers=workers, tell_epoch=False)
+    assert_masks_follow_the_streams(cfg, dataset, epochs)
+
+
+def test_counted_epochs_per_rank_under_a_padded_distributed_sampler(waymo_scans):
+    """Two ranks over three frames: OpenPCDet's DistributedSampler serves each rank ceil(3 / 2) = 2 samples an
+    epoch (one a padded repeat). Each rank (its own dataset, as in its own process) counts its epochs; every
+    sample a rank serves carries the mask of its (seed, epoch, index) stream, the padded repeats included."""
+    cfg = masking_cfg("bev", waymo_scans)
+    ranks = 2
+    served = [[] for _ in range(EPOCHS)]
+    for rank in range(ranks):
+        dataset, _, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                         training=True, logger=logging.getLogger("bridge.masks"))
+        assert len(dataset) == 3
+        dataset.__dict__[sample_identity.ATTR].world_size = ranks  # as attach() finds it under 2 ranks
+        sampler = torch.utils.data.distributed.DistributedSampler(dataset, num_replicas=ranks, rank=rank)
+        loader = torch.utils.data.DataLoader(dataset, batch_size=1, sampler=sampler, collate_fn=dataset.collate_batch)
+        for epoch in range(EPOCHS):
+            sampler.set_epoch(epoch)  # train_model's call: it orders the frames, it tells the dataset nothing
+            served[epoch] += [(batch["frame_id"][0], batch) for batch in loader]
+    _, reference = masks_per_epoch(cfg, "bev", workers=0)
+    for epoch in range(EPOCHS):
+        assert len(served[epoch]) == 4 and {f for f, _ in served[epoch]} == set(reference[epoch])
+        for frame_id, batch in served[epoch]:
+            np.testing.assert_array_equal(batch["bev_mask_cells"], reference[epoch][frame_id][0],
+                                          err_msg=f"{frame_id} {epoch}")
 
 
 def test_merged_epochs_take_the_epoch_from_the_index(waymo_scans):

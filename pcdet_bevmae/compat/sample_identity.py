@@ -3,26 +3,44 @@
 Under `tools/train.py` every sample draws from streams seeded by (seed, epoch, index) (processor/sample_rng.py).
 A stock OpenPCDet dataset hands its DataProcessor only a data dict, so for a BEV-MAE data config the bridge
 records the identity around the dataset's `__getitem__`: the seed is DATA_CONFIG.SEED, the index is the one the
-DataLoader asks for, and the epoch is an `(epoch, index)` pair's (the project's samplers yield those), index //
-frames under OpenPCDet's `--merge_all_iters_to_one_epoch`, or else the one last given to `set_epoch` (OpenPCDet's
-`train_model` tells a dataset no epoch: without a call, every epoch draws epoch 0's masks). The masks then depend
-on neither the DataLoader workers nor the ranks and repeat under the same seed, as under `tools/train.py`.
+DataLoader asks for, and the epoch is, first found of:
+- an `(epoch, index)` pair's (the project's samplers yield those);
+- the one last given to `set_epoch`;
+- index // frames under OpenPCDet's `--merge_all_iters_to_one_epoch`;
+- else the full epochs this process group has served before the sample. OpenPCDet's `train_model` tells a
+  dataset no epoch, but serves each rank exactly len(sampler) samples an epoch (ceil(frames / world size)
+  under its DistributedSampler, frames without), so one counter shared by the DataLoader's workers gives it.
+  A run resumed by OpenPCDet's train.py counts from its first resumed epoch (whose masks are then epoch 0's);
+  `tools/train.py` resumes exactly.
+The masks then depend on neither the DataLoader workers nor the ranks, repeat under the same seed and change with
+the epoch, as under `tools/train.py`.
 
 A spawn-started worker unpickles the dataset into a fresh interpreter: unpickling its `SampleIdentity` wraps
-the dataset class's `__getitem__` there too.
+the dataset class's `__getitem__` there too, and the served counter comes along (shared with the processes the
+DataLoader starts; any other copy counts on its own).
 """
+import math
+
+import torch
+import torch.distributed as dist
+
 from ..defaults import DATA_DEFAULTS
 from ..processor.sample_rng import make_rng_key
 
 ATTR = "_bevmae_identity"
+MAX_WORKERS = 256
 _MARK = "__bevmae_identity_wrapped__"
 
 
 class SampleIdentity:
     """Seed and current epoch of one dataset, and the key of the sample it is serving (None between samples)."""
 
-    def __init__(self, dataset_cls, seed, epoch=0):
-        self.dataset_cls, self.seed, self.epoch = dataset_cls, int(seed), int(epoch)
+    def __init__(self, dataset_cls, seed, world_size=1):
+        self.dataset_cls, self.seed, self.world_size = dataset_cls, int(seed), int(world_size)
+        self.epoch = None  # set by set_epoch; None: counted from the samples served
+        # Samples served, one slot per DataLoader worker (the last for the main process), in shared memory: the
+        # DataLoader hands its workers this tensor itself (forked or spawned), so they all count into it.
+        self.served = torch.zeros(MAX_WORKERS + 1, dtype=torch.int64).share_memory_()
         self.current_key = None
         wrap_getitem(dataset_cls)
 
@@ -33,11 +51,27 @@ class SampleIdentity:
         self.__dict__.update(state)
         wrap_getitem(self.dataset_cls)
 
+    def counted_epoch(self, frames):
+        """The epoch of the sample about to be served (and count it). Each slot has one writer, so no lock: an
+        epoch serves len(sampler) samples and the next epoch's start waits for all of them, so during epoch e the
+        total read here, this sample not yet in it, lies in [e, e + 1) epochs' worth whatever the others add."""
+        worker = torch.utils.data.get_worker_info()
+        slot = MAX_WORKERS if worker is None else worker.id
+        if worker is not None and slot >= MAX_WORKERS:
+            raise ValueError(f"bev_mae masking under OpenPCDet: at most {MAX_WORKERS} DataLoader workers")
+        before = int(self.served.sum())
+        self.served[slot] += 1
+        return before // max(1, math.ceil(frames / self.world_size))
+
 
 def attach(dataset, dataset_cfg):
     """Give a BEV-MAE dataset its identity (seed from DATA_CONFIG.SEED) and wrap its class's `__getitem__`."""
     seed = dataset_cfg.get("SEED", DATA_DEFAULTS["SEED"]) if hasattr(dataset_cfg, "get") else DATA_DEFAULTS["SEED"]
-    setattr(dataset, ATTR, SampleIdentity(type(dataset), seed))
+    setattr(dataset, ATTR, SampleIdentity(type(dataset), seed, world_size=_world_size()))
+
+
+def _world_size():
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
 def set_epoch(dataset, epoch):
@@ -75,9 +109,12 @@ def wrap_getitem(cls):
         identity = self.__dict__.get(ATTR)
         if identity is None:
             return original(self, index)
-        epoch, index = index if isinstance(index, tuple) else (identity.epoch, index)
         if identity.current_key is not None:  # a wrapped subclass method calling this one: its key stands
-            return original(self, index)
+            return original(self, index[1] if isinstance(index, tuple) else index)
+        if isinstance(index, tuple):
+            epoch, index = index
+        else:
+            epoch = identity.epoch if identity.epoch is not None else identity.counted_epoch(len(self))
         identity.current_key = make_rng_key(identity.seed, *_epoch_and_frame(self, epoch, index))
         try:
             return original(self, index)
