@@ -27,7 +27,6 @@ INSTALL_CHOICE := $(VENV)/.choice-spconv-$(SPCONV_EXTRA)-torch-$(TORCH)
 
 DEMO_DATA ?= data/demo
 DEMO_CFG ?= cfgs/demo/bevmae_demo.yaml
-DEMO_PAPER_CFG ?= cfgs/demo/bevmae_demo_paper.yaml
 DEMO_FRAMES ?= 48
 DEMO_EPOCHS ?= 10
 DEMO_OUT := output/demo/bevmae_demo/demo
@@ -56,7 +55,7 @@ FT_LR ?= --batch_size 2 --lr 0.002
 FT_THREADS ?= 1
 FT_STUDY_FRAMES ?= 8
 FT_TARGETS ?= normalized isotropic isotropic_no_density
-FT_VARIANTS ?= voxel_masking no_token coord_norm coord_abs ratio_0.5 ratio_0.9
+FT_VARIANTS ?= voxel_masking no_token coord_norm coord_abs density ratio_0.5 ratio_0.9
 FT_CKPT = $(FT_RUN)/pretrain/$(1)/ckpt/checkpoint_epoch_$(FT_PRETRAIN_EPOCHS).pth
 # $(call ft_probe,EVAL_SET,STEPS)
 ft_probe = OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/probe.py --data $(FT_DATA)/labelled \
@@ -179,14 +178,14 @@ probe-study: probe-finetune-data
 		--random --train_frames $(FT_STUDY_FRAMES) --json $(FT_RUN)/study_$${steps}.json \
 		$(foreach v,$(FT_TARGETS),--variant $(v) cfgs/demo/targets/$(v).yaml $(call FT_CKPT,$(v))) || exit 1; done
 
-# The paper's ablations in small: each variant of cfgs/demo/ablations/ (the paper's recipe with one switch changed)
-# pre-trained like `paper` (DEMO_PAPER_CFG), all fine-tuned at FT_STUDY_FRAMES labelled frames against random init
-# on the validation frames.
+# The paper's ablations in small: `full` is the default demo config (DEMO_CFG), each variant of
+# cfgs/demo/ablations/ the default with one switch changed, all pre-trained alike and fine-tuned at
+# FT_STUDY_FRAMES labelled frames against random init on the validation frames.
 probe-ablations: probe-finetune-data
 	for v in $(FT_VARIANTS); do $(call ft_pretrain,$$v,cfgs/demo/ablations/$$v.yaml) || exit 1; done
-	$(call ft_pretrain,paper,$(DEMO_PAPER_CFG))
+	$(call ft_pretrain,full,$(DEMO_CFG))
 	$(call ft_probe,validation,$(FT_STEPS)) --cfg_file $(DEMO_CFG) --random --train_frames $(FT_STUDY_FRAMES) \
-		--json $(FT_RUN)/ablations.json --variant full $(DEMO_PAPER_CFG) $(call FT_CKPT,paper) \
+		--json $(FT_RUN)/ablations.json --variant full $(DEMO_CFG) $(call FT_CKPT,full) \
 		$(foreach v,$(FT_VARIANTS),--variant $(v) cfgs/demo/ablations/$(v).yaml $(call FT_CKPT,$(v)))
 
 clean:

@@ -163,36 +163,44 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
         cli.main(["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--random", "--train_frames", "1,2"] + tail)
 
 
-def test_ablation_configs_load_and_differ_from_the_demo_config_as_named():
+DEMO_ABLATION_DIFF = {  # file of cfgs/demo/ablations/ -> every value that differs from the default demo config
+    "no_token": {"MODEL.VFE.POINT_TOKEN": False},
+    "coord_norm": {"DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking].COORD_TARGET": "normalized"},
+    "coord_abs": {"DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking].COORD_TARGET": "absolute"},
+    "density": {"MODEL.LOSS.W_DENSITY": 1.0},
+    "ratio_0.5": {"DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking].MASK_RATIO": 0.5},
+    "ratio_0.9": {"DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking].MASK_RATIO": 0.9},
+}
+
+
+@pytest.mark.parametrize("name", sorted(DEMO_ABLATION_DIFF) + ["voxel_masking"])
+def test_demo_ablations_are_the_default_with_one_switch(name):
+    """make probe-ablations: `full` is the shipped default (cfgs/demo/bevmae_demo.yaml); each variant changes
+    one switch of it, checked key by key once both are loaded and validated."""
     import argparse
 
+    from pcdet_bevmae.config import to_plain
     from pcdet_bevmae.probe.cli import load_cfg
+    from test_ablations import ABSENT, flatten
 
-    def cfg(name):
-        return load_cfg(argparse.Namespace(cfg_file=str(REPO / "cfgs" / "demo" / "ablations" / f"{name}.yaml"),
-                                           set_cfgs=None))
+    def flat(path):
+        return flatten(to_plain(load_cfg(argparse.Namespace(cfg_file=str(path), set_cfgs=None))))
 
-    def masking(c):
-        return c.DATA_CONFIG.DATA_PROCESSOR[-1]
+    base = flat(DEMO_CFG)
+    got = flat(REPO / "cfgs" / "demo" / "ablations" / f"{name}.yaml")
+    diff = {k: got.get(k, ABSENT) for k in set(base) | set(got) if base.get(k, ABSENT) != got.get(k, ABSENT)}
+    if name == "voxel_masking":  # the masking strategy: the VoxelMAE model and its step replace BEV-MAE's
+        assert diff["MODEL.NAME"] == "VoxelMAE" and diff["DATA_CONFIG.DATA_PROCESSOR[bev_mae_masking].NAME"] == ABSENT
+        assert diff["DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking].COORD_TARGET"] == "isotropic"
+        assert diff["DATA_CONFIG.DATA_PROCESSOR[voxel_mae_masking].MASK_RATIO"] == 0.7
+        assert not [k for k in diff if not k.startswith(("MODEL.", "DATA_CONFIG.DATA_PROCESSOR[b", "DATA_CONFIG.DATA_PROCESSOR[v"))]
+    else:
+        assert diff == DEMO_ABLATION_DIFF[name]
 
-    base = load_cfg(argparse.Namespace(cfg_file=DEMO_CFG, set_cfgs=None))
-    assert masking(base).MASK_RATIO == 0.7 and base.MODEL.VFE.POINT_TOKEN is True
-    assert cfg("no_token").MODEL.VFE.POINT_TOKEN is False
-    # the ablations vary the paper's recipe, whatever the shipped default is
-    paper = load_cfg(argparse.Namespace(cfg_file=str(REPO / "cfgs" / "demo" / "bevmae_demo_paper.yaml"), set_cfgs=None))
-    for c in (paper, cfg("no_token")):
-        assert masking(c).COORD_TARGET == "normalized" and c.MODEL.LOSS.W_DENSITY == 1.0
-    assert cfg("coord_norm").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_norm")).COORD_TARGET == "normalized"
-    assert cfg("coord_abs").MODEL.LOSS.W_DENSITY == 0.0 and masking(cfg("coord_abs")).COORD_TARGET == "absolute"
-    assert masking(cfg("ratio_0.5")).MASK_RATIO == 0.5 and masking(cfg("ratio_0.9")).MASK_RATIO == 0.9
-    voxel = cfg("voxel_masking")
-    assert voxel.MODEL.NAME == "VoxelMAE" and masking(voxel).NAME == "voxel_mae_masking"
-    for name in ("no_token", "coord_norm", "coord_abs", "ratio_0.5", "ratio_0.9", "voxel_masking"):
-        c = cfg(name)
-        assert c.DATA_CONFIG.POINT_CLOUD_RANGE == base.DATA_CONFIG.POINT_CLOUD_RANGE
-        assert c.DATA_CONFIG.DATA_PROCESSOR[2].VOXEL_SIZE == base.DATA_CONFIG.DATA_PROCESSOR[2].VOXEL_SIZE
-    assert {a[1] for a in study.ABLATIONS} | {a[2] for a in study.ABLATIONS} == {
-        "full", "no_token", "voxel_masking", "coord_norm", "coord_abs", "ratio_0.5", "ratio_0.9"}
+
+def test_the_paper_comparisons_name_demo_ablations():
+    names = {"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"}
+    assert {a[1] for a in study.ABLATIONS} | {a[2] for a in study.ABLATIONS} == names
     assert all(pa > pb for _, _, _, pa, pb, _ in study.ABLATIONS)  # the paper's rows all favour a
 
 

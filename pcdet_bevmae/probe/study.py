@@ -21,12 +21,13 @@ from .finetune import Samples, build_encoder, finetune_once, mean_interval, pair
 from .run import ProbeSetup, log
 
 # The paper's ablations (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels): (comparison,
-# variant a, variant b, paper's mAP of a, of b, note). a - b > 0 in the paper for every row.
+# variant a, variant b, paper's mAP of a, of b, note). a - b > 0 in the paper for every row. The names are
+# make probe-ablations' variants: `full` the shipped default, each other one switch of it (cfgs/demo/ablations/).
 ABLATIONS = (
     ("point token on - off", "full", "no_token", 66.70, 66.49, "Table 4"),
     ("BEV masking - voxel masking", "full", "voxel_masking", 66.70, 66.63, "Table 6"),
     ("coord. normalized - absolute (no density)", "coord_norm", "coord_abs", 66.20, 65.66, "Table 4"),
-    ("with - without density", "full", "coord_norm", 66.70, 66.20, "Table 4"),
+    ("with - without density", "density", "full", 66.70, 66.20, "Table 4"),
     ("mask ratio 0.7 - 0.5", "full", "ratio_0.5", 66.70, 66.45, "Table 7"),
     ("mask ratio 0.7 - 0.9", "full", "ratio_0.9", 66.70, 66.52, "Table 7 has 80 %, not 90 %: its 80 % row"),
 )

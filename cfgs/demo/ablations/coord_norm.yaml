@@ -1,8 +1,9 @@
-# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
-# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again
-# and restates the demo's keys of it (lists replace wholesale), so both loaders read the same config.
-_BASE_CONFIG_: cfgs/demo/bevmae_demo_paper.yaml
-# Coordinate target only (normalized offsets), no density target.
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml (the default recipe: isotropic target, no density) for the
+# fine-tuning ablations (make probe-ablations): the default with one switch changed. OpenPCDet's cfg_from_yaml_file
+# follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again and restates the demo's keys of it
+# (lists replace wholesale), so both loaders read the same config.
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
+# The paper's coordinate target (normalized: dz / range height) instead of isotropic.
 
 DATA_CONFIG:
     _BASE_CONFIG_: cfgs/dataset_configs/waymo_dataset.yaml

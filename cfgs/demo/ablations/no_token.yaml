@@ -1,7 +1,8 @@
-# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
-# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again
-# and restates the demo's keys of it (lists replace wholesale), so both loaders read the same config.
-_BASE_CONFIG_: cfgs/demo/bevmae_demo_paper.yaml
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml (the default recipe: isotropic target, no density) for the
+# fine-tuning ablations (make probe-ablations): the default with one switch changed. OpenPCDet's cfg_from_yaml_file
+# follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again and restates the demo's keys of it
+# (lists replace wholesale), so both loaders read the same config.
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
 # The shared point token off: masked voxels leave the encoder input.
 
 DATA_CONFIG:
@@ -34,7 +35,7 @@ DATA_CONFIG:
           MASK_RATIO: 0.7
           BEV_STRIDE: 8
           CELL_SIZE: [1.6, 1.6]
-          COORD_TARGET: normalized
+          COORD_TARGET: isotropic
           DENSITY_TARGET: occupied_volume
 
 MODEL:

@@ -1,7 +1,8 @@
-# A pre-training variant of cfgs/demo/bevmae_demo.yaml for the fine-tuning ablations (make probe-ablations).
-# OpenPCDet's cfg_from_yaml_file follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again
-# and restates the demo's keys of it (lists replace wholesale), so both loaders read the same config.
-_BASE_CONFIG_: cfgs/demo/bevmae_demo_paper.yaml
+# A pre-training variant of cfgs/demo/bevmae_demo.yaml (the default recipe: isotropic target, no density) for the
+# fine-tuning ablations (make probe-ablations): the default with one switch changed. OpenPCDet's cfg_from_yaml_file
+# follows one _BASE_CONFIG_ level: DATA_CONFIG names the dataset config again and restates the demo's keys of it
+# (lists replace wholesale), so both loaders read the same config.
+_BASE_CONFIG_: cfgs/demo/bevmae_demo.yaml
 # The voxel-masking baseline (VoxelMAE): 70 % of the non-empty voxels removed, their points reconstructed.
 
 DATA_CONFIG:
@@ -32,7 +33,7 @@ DATA_CONFIG:
 
         - NAME: voxel_mae_masking
           MASK_RATIO: 0.7
-          COORD_TARGET: normalized
+          COORD_TARGET: isotropic
 
 MODEL:
     NAME: VoxelMAE
