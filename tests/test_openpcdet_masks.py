@@ -38,11 +38,16 @@ def waymo_scans(tmp_path_factory):
     return root
 
 
+def shipped_cfg(kind, root):
+    """The shipped config on a tiny range, OpenPCDet's augmentation and point shuffle as they are."""
+    return opc_cfg(CONFIGS[kind], REPO, ["DATA_CONFIG.DATA_PATH", str(root), "DATA_CONFIG.POINT_CLOUD_RANGE",
+                                         TINY_RANGE, "DATA_CONFIG.SAMPLED_INTERVAL", "train:1,test:1"])
+
+
 def masking_cfg(kind, root):
-    """The shipped config on a tiny range, without OpenPCDet's augmentation and point shuffle (they draw from
-    numpy's global state, which is OpenPCDet's affair), so a sample's voxels do not depend on who serves it."""
-    cfg = opc_cfg(CONFIGS[kind], REPO, ["DATA_CONFIG.DATA_PATH", str(root), "DATA_CONFIG.POINT_CLOUD_RANGE",
-                                        TINY_RANGE, "DATA_CONFIG.SAMPLED_INTERVAL", "train:1,test:1"])
+    """shipped_cfg without OpenPCDet's augmentation and point shuffle, so that a sample's voxels are the scan's
+    own and the reference mask can be drawn from them by hand."""
+    cfg = shipped_cfg(kind, root)
     cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST = []
     for step in cfg.DATA_CONFIG.DATA_PROCESSOR:
         if step.NAME == "shuffle_points":
@@ -123,6 +128,26 @@ def test_counted_epochs_per_rank_under_a_padded_distributed_sampler(waymo_scans)
         for frame_id, batch in served[epoch]:
             np.testing.assert_array_equal(batch["bev_mask_cells"], reference[epoch][frame_id][0],
                                           err_msg=f"{frame_id} {epoch}")
+
+
+def test_openpcdet_augmentation_follows_the_sample_whoever_serves_it(waymo_scans):
+    """OpenPCDet's flip / rotation / scaling and point shuffle draw from numpy's global state, seeded from the
+    sample's stream while it is served: 2 workers serve the points and masks of 1 process, a rerun repeats
+    them, the next epoch augments anew, and numpy's state outside the dataset is left as it was."""
+    cfg = shipped_cfg("bev", waymo_scans)
+    assert {a.NAME for a in cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST} >= {"random_world_rotation"}
+    np.random.seed(5)
+    outside = np.random.get_state()[1].copy()
+    _, one = masks_per_epoch(cfg, "bev", workers=0)
+    assert np.array_equal(np.random.get_state()[1], outside)
+    _, two = masks_per_epoch(cfg, "bev", workers=2)
+    _, again = masks_per_epoch(cfg, "bev", workers=0)
+    for epoch in range(EPOCHS):
+        for frame_id, (cells, batch) in one[epoch].items():
+            for other in (two, again):
+                np.testing.assert_array_equal(other[epoch][frame_id][1]["points"], batch["points"])
+                np.testing.assert_array_equal(other[epoch][frame_id][0], cells, err_msg=f"{frame_id} {epoch}")
+    assert all(not np.array_equal(one[0][f][1]["points"], one[1][f][1]["points"]) for f in one[0])
 
 
 def test_merged_epochs_take_the_epoch_from_the_index(waymo_scans):

@@ -12,8 +12,10 @@ DataLoader asks for, and the epoch is, first found of:
   under its DistributedSampler, frames without), so one counter shared by the DataLoader's workers gives it.
   A run resumed by OpenPCDet's train.py counts from its first resumed epoch (whose masks are then epoch 0's);
   `tools/train.py` resumes exactly.
-The masks then depend on neither the DataLoader workers nor the ranks, repeat under the same seed and change with
-the epoch, as under `tools/train.py`.
+While the sample is served, numpy's global state is seeded from its key (`host_numpy_seed`), so OpenPCDet's own
+augmentation and point shuffle, which draw from it, follow the sample's stream as well. The masks (and the voxels
+they are drawn from) then depend on neither the DataLoader workers nor the ranks, repeat under the same seed and
+change with the epoch, as under `tools/train.py`.
 
 A spawn-started worker unpickles the dataset into a fresh interpreter: unpickling its `SampleIdentity` wraps
 the dataset class's `__getitem__` there too, and the served counter comes along (shared with the processes the
@@ -21,11 +23,12 @@ DataLoader starts; any other copy counts on its own).
 """
 import math
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
 from ..defaults import DATA_DEFAULTS
-from ..processor.sample_rng import make_rng_key
+from ..processor.sample_rng import STREAM_HOST_NUMPY, make_rng_key
 
 ATTR = "_bevmae_identity"
 MAX_WORKERS = 256
@@ -90,6 +93,12 @@ def current_key(dataset):
     return None if identity is None else identity.current_key
 
 
+def host_numpy_seed(key):
+    """The seed numpy's global state gets while a sample is served: OpenPCDet's own draws (augmentation, point
+    shuffle, nuScenes sweeps) then come from the sample's stream too, and the state outside is restored after."""
+    return np.random.SeedSequence([*key, STREAM_HOST_NUMPY]).generate_state(4)
+
+
 def _epoch_and_frame(dataset, epoch, index):
     """OpenPCDet's merge_all_iters_to_one_epoch runs every epoch as one: index // frames is then the epoch."""
     infos = getattr(dataset, "infos", None)
@@ -116,10 +125,13 @@ def wrap_getitem(cls):
         else:
             epoch = identity.epoch if identity.epoch is not None else identity.counted_epoch(len(self))
         identity.current_key = make_rng_key(identity.seed, *_epoch_and_frame(self, epoch, index))
+        outside = np.random.get_state()
+        np.random.seed(host_numpy_seed(identity.current_key))
         try:
             return original(self, index)
         finally:
             identity.current_key = None
+            np.random.set_state(outside)
 
     setattr(__getitem__, _MARK, True)
     __getitem__.__wrapped__ = original

@@ -15,6 +15,7 @@ STREAM_AUGMENT = 0
 STREAM_SHUFFLE = 1
 STREAM_MASK = 2
 STREAM_REPLACE = 3  # the frame replacing a bad one (with the attempt number)
+STREAM_HOST_NUMPY = 4  # numpy's global state while the OpenPCDet bridge serves a sample (compat/sample_identity.py)
 STREAM_SWEEPS = 101  # the nuScenes sweep subset
 STREAM_SOURCES = 102  # CombinedDataset: the per-epoch permutation of a source's frames
 STREAM_SOURCE_SWEEPS = 103  # CombinedDataset: a source's sweep subset
