@@ -11,34 +11,23 @@
    divided by the RMS at every occupied cell (> 1: the class stands out of the map), for the checkpoint's encoder
    and a random one (seed 0).
 """
-import copy
-
 import numpy as np
 import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
-from .features import ProbeError, probe_data_config
-from .finetune import Samples, batchnorms, build_encoder
+from .features import ProbeError, probe_data_config, waymo_split
+from .finetune import Samples, batchnorms, build_encoder, encoder_pass, run_modules
 
 
 class _MaskedFrames:
     """The labelled frames through the pre-training pipeline (masking kept; no augmentation, no shuffling)."""
 
     def __init__(self, cfg, frames):
-        from ..datasets.waymo import WaymoDataset
-
         if frames.kind != "waymo":
             raise ProbeError("--diagnose reads processed-Waymo layouts (also the demo scenes) only")
-
-        data_cfg = probe_data_config(cfg.DATA_CONFIG, frames.dataset.dataset_cfg.DATA_PATH)
-        data_cfg.DATA_PROCESSOR = copy.deepcopy(cfg.DATA_CONFIG.DATA_PROCESSOR)
-        for step in data_cfg.DATA_PROCESSOR:
-            if step.get("NAME") == "shuffle_points":
-                step.SHUFFLE_ENABLED = {"train": False, "test": False}
-        data_cfg.DATA_SPLIT = dict(data_cfg.DATA_SPLIT, test=data_cfg.DATA_SPLIT["train"])
-        data_cfg.SAMPLED_INTERVAL = dict(data_cfg.SAMPLED_INTERVAL, test=data_cfg.SAMPLED_INTERVAL["train"])
-        dataset = WaymoDataset(data_cfg, class_names=None, training=False, root_path=data_cfg.DATA_PATH)
+        data_cfg = probe_data_config(cfg.DATA_CONFIG, frames.dataset.dataset_cfg.DATA_PATH, keep_masking=True)
+        dataset = waymo_split(data_cfg, "train")
         wanted = {frames.frame_id(k) for k in range(len(frames))}
         self.items = [dataset[i] for i, info in enumerate(dataset.infos) if str(info.get("frame_id")) in wanted]
         if not self.items or "voxel_masked" not in self.items[0]:
@@ -60,26 +49,13 @@ def _running(modules):
     return [(bn.running_mean.double().clone(), bn.running_var.double().clone()) for bn in batchnorms(modules)]
 
 
-@torch.no_grad()
 def reestimate(modules, samples, batch_size=2):
     """Each BatchNorm's cumulative-average statistics over `samples` (the modules' own are restored after)."""
-    bns = batchnorms(modules)
-    saved = [(bn.momentum, bn.running_mean.clone(), bn.running_var.clone()) for bn in bns]
+    saved = _running(modules)
     modes = [[m.training for m in module.modules()] for module in modules]
-    for bn in bns:
-        bn.reset_running_stats()
-        bn.momentum = None
-    for module in modules:
-        module.train()
-    for start in range(0, len(samples), batch_size):
-        batch = samples.batch(range(start, min(start + batch_size, len(samples))))
-        for module in modules:
-            batch = module(batch)
+    encoder_pass(modules, samples, lambda batch: run_modules(modules, batch), batch_size, reestimate_bn=True)
     stats = _running(modules)
-    for bn, (momentum, mean, var) in zip(bns, saved):
-        bn.momentum = momentum
-        bn.running_mean.copy_(mean)
-        bn.running_var.copy_(var)
+    set_stats(modules, saved)
     for module, flags in zip(modules, modes):
         for m, flag in zip(module.modules(), flags):
             m.training = flag
@@ -95,17 +71,9 @@ def compare_stats(reference, other, eps=1e-5):
     return rows
 
 
-@torch.no_grad()
 def bev_maps(modules, samples, batch_size=2):
-    for module in modules:
-        module.eval()
-    maps = []
-    for start in range(0, len(samples), batch_size):
-        batch = samples.batch(range(start, min(start + batch_size, len(samples))))
-        for module in modules:
-            batch = module(batch)
-        maps.append(batch["spatial_features"].double())
-    return torch.cat(maps)
+    maps = encoder_pass(modules, samples, lambda batch: run_modules(modules, batch)["spatial_features"], batch_size)
+    return torch.cat(maps).double()
 
 
 def class_contrast(maps, targets, num_classes):

@@ -41,14 +41,14 @@ class ProbeError(ValueError):
 
 # ----------------------------------------------------------------------------- data
 
-def probe_data_config(data_cfg, data_path=None):
-    """A copy of DATA_CONFIG for probing: DATA_PATH replaced, masking steps removed, no augmentation, no
-    shuffling."""
+def probe_data_config(data_cfg, data_path=None, keep_masking=False):
+    """A copy of DATA_CONFIG for probing: DATA_PATH replaced, masking steps removed (unless keep_masking), no
+    augmentation, no shuffling."""
     data_cfg = copy.deepcopy(data_cfg)
     if data_path is not None:
         data_cfg.DATA_PATH = str(data_path)
     data_cfg.DATA_PROCESSOR = [step for step in data_cfg.get("DATA_PROCESSOR", [])
-                               if step.get("NAME") not in MASKING_STEP_NAMES]
+                               if keep_masking or step.get("NAME") not in MASKING_STEP_NAMES]
     for step in data_cfg.DATA_PROCESSOR:
         if step.get("NAME") == "shuffle_points":
             step.SHUFFLE_ENABLED = {"train": False, "test": False}
@@ -83,7 +83,8 @@ def spread(available, wanted):
     return sorted(set(np.round(np.linspace(0, available - 1, wanted)).astype(int).tolist()))
 
 
-def _waymo_split(data_cfg, mode):
+def waymo_split(data_cfg, mode):
+    """The `mode` split of a processed-Waymo layout, read as a test split (no augmentation)."""
     from ..datasets.waymo import WaymoDataset
 
     cfg = copy.deepcopy(data_cfg)
@@ -116,7 +117,7 @@ def _nonempty_info_files(data_cfg, mode):
 def _all_frames(data_cfg, kind):
     """One dataset holding every frame of a DATA_PATH (train split, then val split)."""
     if kind == "WaymoDataset":
-        first, second = _waymo_split(data_cfg, "train"), _waymo_split(data_cfg, "test")
+        first, second = waymo_split(data_cfg, "train"), waymo_split(data_cfg, "test")
         seen = {info["frame_id"] for info in first.infos}
         first.infos = first.infos + [info for info in second.infos if info["frame_id"] not in seen]
         return first
@@ -138,7 +139,7 @@ def open_frames(data_cfg, train_frames=None, val_frames=None, val_data_path=None
         held = _all_frames(other, kind)
         return train, FrameSet(held, spread(len(held), val_frames), train.kind)
     if kind == "WaymoDataset":
-        train_set, val_set = _waymo_split(data_cfg, "train"), _waymo_split(data_cfg, "test")
+        train_set, val_set = waymo_split(data_cfg, "train"), waymo_split(data_cfg, "test")
         if not any("annos" in info for info in train_set.infos):
             raise ProbeError(f"{data_cfg.DATA_PATH}: the infos carry no 'annos' (boxes); the probe needs labelled "
                              "frames (tools/make_demo_data.py writes them unless --no_annos)")

@@ -135,30 +135,42 @@ def batchnorms(modules):
     return [m for module in modules for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
 
 
+def run_modules(modules, batch):
+    """A batch through the encoder modules (masked batches too; FinetuneNet.bev refuses those)."""
+    for module in modules:
+        batch = module(batch)
+    return batch
+
+
 @torch.no_grad()
+def encoder_pass(modules, samples, forward, batch_size=2, reestimate_bn=False):
+    """[forward(batch)] over `samples` in batches, no gradients; eval mode after. With reestimate_bn the pass runs
+    in train mode and leaves each BatchNorm's running statistics at the cumulative average over it."""
+    bns = batchnorms(modules)
+    saved = [bn.momentum for bn in bns]
+    if reestimate_bn:
+        for bn in bns:
+            bn.reset_running_stats()
+            bn.momentum = None
+    for module in modules:
+        module.train(reestimate_bn)
+    out = [forward(samples.batch(range(start, min(start + batch_size, len(samples)))))
+           for start in range(0, len(samples), batch_size)]
+    for bn, momentum in zip(bns, saved):
+        bn.momentum = momentum
+    for module in modules:
+        module.eval()
+    return out
+
+
 def recalibrate_bn(net, samples, batch_size=2):
     """Running BatchNorm statistics = the cumulative average over `samples` (train mode, no gradients). Returns
     the BEV maps of that pass [N, C, H, W] (BatchNorm on each batch's statistics)."""
-    bns = batchnorms(net.encoder)
-    saved = [bn.momentum for bn in bns]
-    for bn in bns:
-        bn.reset_running_stats()
-        bn.momentum = None
-    net.encoder.train()
-    maps = [net.bev(samples.batch(range(start, min(start + batch_size, len(samples)))))
-            for start in range(0, len(samples), batch_size)]
-    for bn, momentum in zip(bns, saved):
-        bn.momentum = momentum
-    net.encoder.eval()
-    return torch.cat(maps).float()
+    return torch.cat(encoder_pass(net.encoder, samples, net.bev, batch_size, reestimate_bn=True)).float()
 
 
-@torch.no_grad()
 def encode_all(net, samples, batch_size=2):
-    net.encoder.eval()
-    maps = [net.bev(samples.batch(range(s, min(s + batch_size, len(samples)))))
-            for s in range(0, len(samples), batch_size)]
-    return torch.cat(maps).float()
+    return torch.cat(encoder_pass(net.encoder, samples, net.bev, batch_size)).float()
 
 
 def param_groups(net, lr, encoder_lr):
