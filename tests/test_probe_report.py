@@ -46,3 +46,37 @@ def test_files_of_other_protocols_are_refused(tmp_path):
     b = sweep_file(tmp_path / "b.json", [1], [0.5], [0.4], steps=240)
     with pytest.raises(ProbeError, match="--steps"):
         report_runs([a, b])
+
+
+def ablation_file(path, seeds, values):
+    """values: {variant: [probe_map per seed]}, random included."""
+    runs = [dict(record("random" if name == "random" else "pretrained", s, v), variant=name)
+            for name, per_seed in values.items() for s, v in zip(seeds, per_seed)]
+    variants = [[name, f"{name}.yaml", f"{name}.pth"] for name in values if name != "random"]
+    payload = {"kind": "finetune_ablations", "variants": variants, "seeds": seeds, "held_out_frames": ["f0"],
+               "args": {"steps": 24}, "summary": {}, "runs": runs, "seconds": 1.0}
+    path.write_text(json.dumps(payload))
+    return path
+
+
+def test_variants_run_later_join_the_table_and_random_init_counts_once(tmp_path):
+    first = ablation_file(tmp_path / "a.json", [0, 1, 2], {"a": [0.5, 0.6, 0.7], "random": [0.4, 0.4, 0.5]})
+    later = ablation_file(tmp_path / "b.json", [0, 1, 2], {"b": [0.45, 0.5, 0.5], "random": [0.4, 0.4, 0.5]})
+    table, merged = report_runs([first, later])
+    assert len(merged["runs"]) == 9
+    b_minus_a = np.array([-0.05, -0.1, -0.2])
+    half = 4.3027 * b_minus_a.std(ddof=1) / np.sqrt(3)             # t_{0.975, 2}
+    (row,) = [c for c in merged["summary"]["comparisons"] if c["comparison"] == "b - a"]
+    np.testing.assert_allclose(row["here"], [b_minus_a.mean(), b_minus_a.std(ddof=1), b_minus_a.mean() - half,
+                                             b_minus_a.mean() + half], rtol=1e-9)
+    np.testing.assert_allclose(merged["summary"]["variants"]["b"]["minus_random"][0], 0.05, rtol=1e-9)
+
+
+def test_a_run_that_scored_otherwise_in_another_file_is_refused(tmp_path):
+    first = ablation_file(tmp_path / "a.json", [0], {"a": [0.5], "random": [0.4]})
+    later = ablation_file(tmp_path / "b.json", [0], {"b": [0.45], "random": [0.41]})
+    with pytest.raises(ProbeError, match="random"):
+        report_runs([first, later])
+    short = ablation_file(tmp_path / "c.json", [1], {"b": [0.45], "random": [0.4]})
+    with pytest.raises(ProbeError, match="every seed"):
+        report_runs([first, short])
