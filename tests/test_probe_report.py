@@ -6,7 +6,7 @@ import pytest
 
 from pcdet_bevmae.probe.cli import main
 from pcdet_bevmae.probe.features import ProbeError
-from pcdet_bevmae.probe.study import report_runs
+from pcdet_bevmae.probe.report import report_runs
 
 CLASSES = ("Vehicle", "Pedestrian")
 

@@ -14,4 +14,6 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 - `cli`: `tools/probe.py`'s command line
 - `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head; paired t-intervals
 - `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture
+- `report`: `--report`, one table from the JSON files of runs split over processes or run later
+- `diagnose`: `--diagnose`, BatchNorm statistics and feature scale per class of a checkpoint's encoder
 """

@@ -149,7 +149,7 @@ def frozen_main(args, cfg, seeds):
 
 
 def report_main(argv):
-    from .study import report_runs
+    from .report import report_runs
 
     parser = argparse.ArgumentParser(description="one table from fine-tuning runs split over processes")
     parser.add_argument("--report", nargs="+", required=True, metavar="JSON")

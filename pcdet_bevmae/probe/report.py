@@ -1,0 +1,48 @@
+"""`tools/probe.py --report`: one table from the JSON files of fine-tuning runs split over processes (seeds or
+points) or run later (variants), as if they were one run."""
+import json
+from pathlib import Path
+
+from .features import ProbeError
+from .study import ablation_table, sweep_table
+
+
+def _unique_runs(records):
+    """Runs in order, one per (variant or init, point, seed): a run present in two files (e.g. random init, which
+    every ablation file reruns) is kept once, and must have scored the same in both."""
+    kept = {}
+    for r in records:
+        key = (r.get("variant", r.get("init")), r.get("point"), r["seed"])
+        if key in kept and kept[key]["probe_map"] != r["probe_map"]:
+            raise ProbeError(f"--report: run {key} scored {kept[key]['probe_map']} and {r['probe_map']} in two "
+                             "files: not the same protocol")
+        kept.setdefault(key, r)
+    return list(kept.values())
+
+
+def report_runs(paths, out_json=None):
+    """One table from the JSON files of several sweep (or several ablation) runs of the same protocol, e.g. the
+    seeds split over processes or variants run later: the table is made over the union of seeds and variants."""
+    payloads = [json.loads(Path(p).read_text()) for p in paths]
+    kinds = {p.get("kind") for p in payloads}
+    if len(kinds) != 1 or kinds - {"finetune_sweep", "finetune_ablations"}:
+        raise ProbeError(f"--report: give JSON files of one kind (sweep or ablations), got {sorted(map(str, kinds))}")
+    steps = {p["args"].get("steps") for p in payloads}
+    frames = {tuple(p["held_out_frames"]) for p in payloads}
+    if len(steps) != 1 or len(frames) != 1:
+        raise ProbeError("--report: the files differ in --steps or in their held-out frames")
+    records = _unique_runs(r for p in payloads for r in p["runs"])
+    seeds = sorted({r["seed"] for r in records})
+    if kinds == {"finetune_sweep"}:
+        points = sorted({r["point"] for r in records})
+        class_names = list(records[0]["ap"])
+        table, summary = sweep_table(records, points, seeds, class_names)
+    else:
+        variants = list(dict.fromkeys(v[0] for p in payloads for v in p["variants"]))
+        if any(len({r["seed"] for r in records if r["variant"] == name}) != len(seeds) for name in variants):
+            raise ProbeError("--report: every variant needs a run at every seed of the files")
+        table, summary = ablation_table(records, variants, seeds)
+    merged = dict(payloads[0], runs=records, seeds=seeds, summary=summary, merged_from=[str(p) for p in paths])
+    if out_json:
+        Path(out_json).write_text(json.dumps(merged, indent=2, default=str) + "\n")
+    return table, merged
