@@ -80,3 +80,6 @@ def test_a_run_that_scored_otherwise_in_another_file_is_refused(tmp_path):
     short = ablation_file(tmp_path / "c.json", [1], {"b": [0.45], "random": [0.4]})
     with pytest.raises(ProbeError, match="every seed"):
         report_runs([first, short])
+    without_random = ablation_file(tmp_path / "d.json", [1], {"a": [0.55]})
+    with pytest.raises(ProbeError, match="every seed"):  # random init has no run at seed 1
+        report_runs([first, without_random])

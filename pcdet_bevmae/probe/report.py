@@ -39,7 +39,8 @@ def report_runs(paths, out_json=None):
         table, summary = sweep_table(records, points, seeds, class_names)
     else:
         variants = list(dict.fromkeys(v[0] for p in payloads for v in p["variants"]))
-        if any(len({r["seed"] for r in records if r["variant"] == name}) != len(seeds) for name in variants):
+        if any(len({r["seed"] for r in records if r["variant"] == name}) != len(seeds)
+               for name in variants + ["random"]):
             raise ProbeError("--report: every variant needs a run at every seed of the files")
         table, summary = ablation_table(records, variants, seeds)
     merged = dict(payloads[0], runs=records, seeds=seeds, summary=summary, merged_from=[str(p) for p in paths])
