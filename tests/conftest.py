@@ -5,7 +5,9 @@ imported and registers into it: see openpcdet_site/openpcdet_env.py.
 """
 import copy
 import os
+import signal
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +147,20 @@ def _openpcdet_global_cfg():
     yield
     pcdet.config.cfg.clear()
     pcdet.config.cfg.update(saved)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def no_process_outlives_the_session(tmp_path_factory):
+    """Kills what a test left running in its tmp folder and warns with the command line, which names the test."""
+    yield
+    from processes import leftovers
+
+    for pid, line in leftovers(str(tmp_path_factory.getbasetemp())):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            continue
+        warnings.warn(f"a test left process {pid} running, killed: {line[:400]}")
 
 
 def pytest_report_header(config):

@@ -4,7 +4,6 @@ A non-finite loss on one rank, or one rank's bad data, must not leave the other 
 before, rank 1 skipping a step while rank 0 entered the gradient all-reduce hung the job."""
 import os
 import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -13,6 +12,7 @@ import pytest
 import torch
 
 from pcdet_bevmae.demo import write_folder
+from processes import run_group
 from train_hooks import hooks
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +33,7 @@ def launch(cmd, inject=None, timeout=240):
     env = hooks.env(dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1",
                          PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}"), nan_loss=inject)
     start = time.time()
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    proc = run_group(cmd, env, timeout)
     return proc.returncode, proc.stdout + proc.stderr, time.time() - start
 
 

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from pcdet_bevmae.demo import write_folder
+from processes import kill_group, run_group
 from test_models import ListDataset
 
 REPO = Path(__file__).resolve().parents[1]
@@ -31,7 +32,7 @@ def env():
 
 
 def run(cmd, expect_ok=True):
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env(), timeout=600)
+    proc = run_group(cmd, env(), 600)
     out = proc.stdout + proc.stderr
     assert (proc.returncode == 0) == expect_ok, out[-4000:]
     return out
@@ -91,8 +92,7 @@ def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, scans):
         assert proc.returncode != 0
         assert time.time() - killed_at < 120
     finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
+        kill_group(proc.pid)    # the launcher may be gone and a rank still asleep in its group
 
 
 def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, scans):
