@@ -17,8 +17,9 @@ def record(init, seed, value, point=8):
             "mean": {"1.0": value, "2.0": value}, "point": point}
 
 
-def sweep_file(path, seeds, pre, rnd, steps=24):
-    runs = [r for s, a, b in zip(seeds, pre, rnd) for r in (record("pretrained", s, a), record("random", s, b))]
+def sweep_file(path, seeds, pre, rnd, steps=24, point=8):
+    runs = [r for s, a, b in zip(seeds, pre, rnd)
+            for r in (record("pretrained", s, a, point), record("random", s, b, point))]
     payload = {"kind": "finetune_sweep", "ckpt": "x.pth", "seeds": seeds, "held_out_frames": ["f0", "f1"],
                "args": {"steps": steps}, "summary": [], "runs": runs, "seconds": 1.0}
     path.write_text(json.dumps(payload))
@@ -39,6 +40,25 @@ def test_two_halves_make_the_table_of_the_whole(tmp_path, capsys):
     assert json.loads((tmp_path / "all.json").read_text())["summary"] == merged["summary"]
     main(["--report", str(a), str(b)])
     assert f"{diff.mean():+.3f}" in capsys.readouterr().out
+
+
+def test_a_point_run_later_with_fewer_seeds_has_its_own_interval(tmp_path):
+    full = sweep_file(tmp_path / "a.json", [0, 1, 2, 3], [0.5, 0.6, 0.7, 0.6], [0.4, 0.45, 0.5, 0.5])
+    later = sweep_file(tmp_path / "b.json", [0, 1], [0.3, 0.5], [0.4, 0.4], point=16)
+    table, merged = report_runs([full, later])
+    eight, sixteen = merged["summary"]
+    assert eight["seeds"] == [0, 1, 2, 3] and eight["wins"] == 4
+    diff = np.array([-0.1, 0.1])
+    half = 12.7062 * diff.std(ddof=1) / np.sqrt(2)                # t_{0.975, 1}
+    assert sixteen["seeds"] == [0, 1] and sixteen["wins"] == 1
+    np.testing.assert_allclose(sixteen["difference"], [0.0, diff.std(ddof=1), -half, half], atol=1e-12)
+    assert " 1/2 " in table and " 4/4 " in table
+    lone = sweep_file(tmp_path / "c.json", [5], [0.5], [0.4], point=32)
+    payload = json.loads(lone.read_text())
+    payload["runs"] = payload["runs"][:1]                          # the pre-trained run alone
+    lone.write_text(json.dumps(payload))
+    with pytest.raises(ProbeError, match="32 labelled frames: pre-trained runs at seeds \\[5\\], random init at \\[\\]"):
+        report_runs([full, lone])
 
 
 def test_files_of_other_protocols_are_refused(tmp_path):

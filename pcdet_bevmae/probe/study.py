@@ -130,20 +130,26 @@ def sweep_table(records, points, seeds, class_names):
     for n in points:
         pre = {r["seed"]: r for r in records if r["init"] == "pretrained" and r["point"] == n}
         rnd = {r["seed"]: r for r in records if r["init"] == "random" and r["point"] == n}
-        a = [pre[s]["probe_map"] for s in seeds]
-        b = [rnd[s]["probe_map"] for s in seeds]
+        if set(pre) != set(rnd):
+            raise ProbeError(f"{n} labelled frames: pre-trained runs at seeds {sorted(pre)}, random init at "
+                             f"{sorted(rnd)}: the paired difference needs both at every seed")
+        point_seeds = [s for s in seeds if s in pre]   # a point run later may have fewer seeds (--report)
+        a = [pre[s]["probe_map"] for s in point_seeds]
+        b = [rnd[s]["probe_map"] for s in point_seeds]
         pm, psd, plo, phi = mean_interval(a)
         rm, rsd, rlo, rhi = mean_interval(b)
         dm, dsd, dlo, dhi = paired_interval(a, b)
         wins = sum(x > y for x, y in zip(a, b))
-        per_class = [_nanmean([class_map(pre[s], c) - class_map(rnd[s], c) for s in seeds]) for c in class_names]
-        frames = pre[seeds[0]]["train_frames"]
+        per_class = [_nanmean([class_map(pre[s], c) - class_map(rnd[s], c) for s in point_seeds])
+                     for c in class_names]
+        frames = pre[point_seeds[0]]["train_frames"]
         rows.append(f"{frames:>6d}  {_fmt(pm, psd):>15s}  {_fmt(rm, rsd):>15s}  {_fmt_ci(dm, dlo, dhi):>26s}  "
-                    f"{f'{wins}/{len(seeds)}':>5s}  " + "  ".join(f"{v:>+11.3f}" for v in per_class))
+                    f"{f'{wins}/{len(point_seeds)}':>5s}  " + "  ".join(f"{v:>+11.3f}" for v in per_class))
         summary.append({"train_frames": frames, "pretrained": [pm, psd, plo, phi], "random": [rm, rsd, rlo, rhi],
                         "difference": [dm, dsd, dlo, dhi], "wins": wins,
-                        "class_difference": dict(zip(class_names, per_class))})
-    rows.append(f"probe_map (mean of AP@1m and AP@2m over classes), mean ± sd over seeds {list(seeds)}; difference = "
+                        "class_difference": dict(zip(class_names, per_class)), "seeds": point_seeds})
+    rows.append(f"probe_map (mean of AP@1m and AP@2m over classes), mean ± sd over seeds {list(seeds)} (those a point "
+                "has, as its wins count); difference = "
                 "pre-trained - random paired by seed, 95 % t-interval; wins = seeds where pre-trained is higher; "
                 "d CLASS = mean paired difference of that class's (AP@1m + AP@2m) / 2")
     return "\n".join(rows), summary
