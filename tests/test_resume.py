@@ -40,13 +40,13 @@ def assert_same_state(got, want, where):
 
 
 def kill_after_first_epoch(cmd, out, env):
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
     first = out / "ckpt" / "checkpoint_epoch_1.pth"
     deadline = time.time() + 300
     while not first.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     assert first.exists(), "no checkpoint of epoch 1 before the deadline"
-    os.kill(proc.pid, signal.SIGKILL)
+    os.killpg(proc.pid, signal.SIGKILL)   # the job, DataLoader workers too (a worker orphaned this way can sleep on)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     (out / "ckpt" / "checkpoint_epoch_2.pth").unlink(missing_ok=True)  # killed late: resume from epoch 1 all the same

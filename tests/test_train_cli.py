@@ -101,13 +101,13 @@ def test_killed_run_resumes_with_the_same_command(tmp_path, waymo_root):
     out = tmp_path / "run"
     cmd = train_cmd(out, waymo_root, epochs=6)
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
     first = out / "ckpt" / "checkpoint_epoch_1.pth"
     deadline = time.time() + 300
     while not first.exists() and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     assert first.exists(), "no checkpoint before the deadline"
-    os.kill(proc.pid, signal.SIGKILL)
+    os.killpg(proc.pid, signal.SIGKILL)   # the job, DataLoader workers too (a worker orphaned this way can sleep on)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
 
