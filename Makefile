@@ -38,14 +38,18 @@ PROBE_FRAMES ?= 64
 PROBE_PRETRAIN_EPOCHS ?= 10
 PROBE_SEEDS ?= 3
 
-# The transfer study (docs/transfer_study.md): four disjoint sets of generated scenes (other seeds): unlabelled
-# frames for pre-training, labelled ones (one scene each) for fine-tuning, validation ones that choose, and test ones
-# scored once by probe-finetune. Two fine-tuning schedules: FT_STEPS (short) and FT_STEPS_LONG (converged).
+# The transfer study (docs/transfer_study.md): disjoint sets of generated scenes (other seeds): unlabelled frames
+# for pre-training, labelled ones (one scene each) for fine-tuning, validation ones that choose, and test ones scored
+# by probe-finetune (test2, fresh for the fourth round, with the labelled frames drawn per seed; test, the first
+# rounds' set). Two fine-tuning schedules: FT_STEPS (short) and FT_STEPS_LONG (converged).
 FT_DATA ?= data/finetune
 FT_RUN ?= output/probe_finetune
 FT_PRETRAIN_FRAMES ?= 256
 FT_LABELLED_FRAMES ?= 33
 FT_EVAL_FRAMES ?= 16
+FT_TEST_FRAMES ?= 32
+FT_TEST ?= test2
+FT_DRAW ?= --draw_frames
 FT_PRETRAIN_EPOCHS ?= 8
 FT_POINTS ?= 2,4,8,16,32
 FT_SEEDS ?= 5
@@ -158,6 +162,8 @@ probe-finetune-data: $(VENV)/.installed-viz
 		--frames_per_sequence 1 --seed 4 --quiet
 	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test --num_frames $(FT_EVAL_FRAMES) \
 		--frames_per_sequence 1 --seed 5 --quiet
+	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test2 --num_frames $(FT_TEST_FRAMES) \
+		--frames_per_sequence 1 --seed 6 --quiet
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \
@@ -166,8 +172,8 @@ ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY
 
 probe-finetune: probe-finetune-data
 	$(call ft_pretrain,full,$(DEMO_CFG))
-	for steps in $(FT_STEPS) $(FT_STEPS_LONG); do $(call ft_probe,test,$$steps) --cfg_file $(DEMO_CFG) \
-		--compare $(call FT_CKPT,full) --train_frames $(FT_POINTS) --json $(FT_RUN)/sweep_$${steps}.json \
+	for steps in $(FT_STEPS) $(FT_STEPS_LONG); do $(call ft_probe,$(FT_TEST),$$steps) --cfg_file $(DEMO_CFG) \
+		$(FT_DRAW) --compare $(call FT_CKPT,full) --train_frames $(FT_POINTS) --json $(FT_RUN)/sweep_$${steps}.json \
 		--plot $(FT_RUN)/sweep_$${steps}.png || exit 1; done
 
 # The choice of the default target: each candidate of cfgs/demo/targets/ pre-trained like `full`, all fine-tuned at

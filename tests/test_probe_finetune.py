@@ -57,6 +57,35 @@ def test_batch_order_is_a_function_of_the_seed():
     assert finetune.batch_order(2, 4, steps=3, seed=0)[0] in ([0, 1], [1, 0])  # batch capped at the frames
 
 
+# ----------------------------------------------------------------------------- frames drawn per seed
+
+def test_drawn_frames_are_a_function_of_the_seed_and_nest():
+    for seed in range(6):
+        draws = [study.drawn_frames(32, n, seed) for n in (2, 4, 8, 16, 32)]
+        for small, large in zip(draws, draws[1:]):
+            assert set(small) < set(large)                          # a seed's 2 frames are among its 4, ...
+        assert [len(d) for d in draws] == [2, 4, 8, 16, 32] and draws[-1] == list(range(32))
+        assert all(d == sorted(set(d)) and 0 <= d[0] and d[-1] < 32 for d in draws)
+        assert study.drawn_frames(32, 4, seed) == draws[1]
+    assert len({tuple(study.drawn_frames(32, 4, seed)) for seed in range(6)}) == 6  # seeds draw other frames
+    assert study.drawn_frames(3, 5, 0) == [0, 1, 2] and study.drawn_frames(3, None, 0) == [0, 1, 2]
+
+
+def test_drawn_frames_reach_both_inits_and_differ_by_seed(tiny_scenes, one_thread):  # noqa: F811
+    setup = study.FinetuneSetup(_demo_cfg(tiny_scenes), tiny_scenes, _ft_opts(draw_frames=True, steps=1), [1, 2])
+    pool = setup.setups[None].train
+    ids = [pool.frame_id(k) for k in range(len(pool))]
+    assert len(ids) >= 2 and list(setup.setups) == [None]           # one pool of frames, every point drawn from it
+    seen = {}
+    for seed in (0, 1, 2, 3):
+        one = setup.run(1, seed)["train_frame_ids"]
+        assert one == [ids[study.drawn_frames(len(ids), 1, seed)[0]]]
+        assert setup.run(1, seed)["train_frame_ids"] == one          # and the same again (the other init)
+        assert set(one) <= set(setup.run(2, seed)["train_frame_ids"])
+        seen[seed] = one
+    assert len({tuple(v) for v in seen.values()}) > 1
+
+
 # ----------------------------------------------------------------------------- the encoder trains
 
 def _ft_opts(**kw):

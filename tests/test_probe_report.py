@@ -66,6 +66,12 @@ def test_files_of_other_protocols_are_refused(tmp_path):
     b = sweep_file(tmp_path / "b.json", [1], [0.5], [0.4], steps=240)
     with pytest.raises(ProbeError, match="--steps"):
         report_runs([a, b])
+    drawn = sweep_file(tmp_path / "c.json", [1], [0.5], [0.4], steps=24)
+    payload = json.loads(drawn.read_text())
+    payload["args"]["draw_frames"] = True                          # frames drawn per seed: another protocol
+    drawn.write_text(json.dumps(payload))
+    with pytest.raises(ProbeError, match="--draw_frames"):
+        report_runs([a, drawn])
 
 
 def ablation_file(path, seeds, values):

@@ -50,6 +50,10 @@ def build_parser():
     tune = parser.add_argument_group("fine-tuning (--finetune; see pcdet_bevmae/probe/finetune.py)")
     tune.add_argument("--finetune", action="store_true",
                       help="train the encoder with the head (default: frozen encoder, cached features)")
+    tune.add_argument("--draw_frames", action="store_true",
+                      help="draw the labelled frames per seed from the whole train split (seed s: the first n of a "
+                           "permutation drawn from s, the same for both inits); default: n spread evenly, the same "
+                           "frames at every seed")
     tune.add_argument("--steps", type=int, default=60, help="optimizer steps per run, the same for every point")
     tune.add_argument("--encoder_lr", type=float, default=None, help="encoder learning rate (default: --lr / 10)")
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")

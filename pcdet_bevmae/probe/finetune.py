@@ -16,6 +16,7 @@ Per run (one init, one number of labelled frames, one seed s):
 
 Nothing here reads a held-out frame before step 5.
 """
+import copy
 import math
 import time
 
@@ -24,7 +25,7 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
-from .features import ProbeError, build_probe_model, encoder_modules, load_encoder_weights
+from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_encoder_weights
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, evaluate
 from .run import predict
@@ -81,6 +82,15 @@ class Samples:
 
     def __len__(self):
         return len(self.items)
+
+    def subset(self, idx):
+        """The samples of positions `idx` (read already; nothing is read again)."""
+        if list(idx) == list(range(len(self.items))):
+            return self
+        out = copy.copy(self)
+        out.frames = FrameSet(self.frames.dataset, [self.frames.indices[i] for i in idx], self.frames.kind)
+        out.items = [self.items[i] for i in idx]
+        return out
 
     def batch(self, idx):
         return load_data_to_device(collate_batch([self.items[i] for i in idx]), "cpu")

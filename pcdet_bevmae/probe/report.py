@@ -29,8 +29,9 @@ def report_runs(paths, out_json=None):
         raise ProbeError(f"--report: give JSON files of one kind (sweep or ablations), got {sorted(map(str, kinds))}")
     steps = {p["args"].get("steps") for p in payloads}
     frames = {tuple(p["held_out_frames"]) for p in payloads}
-    if len(steps) != 1 or len(frames) != 1:
-        raise ProbeError("--report: the files differ in --steps or in their held-out frames")
+    drawn = {bool(p["args"].get("draw_frames", False)) for p in payloads}
+    if len(steps) != 1 or len(frames) != 1 or len(drawn) != 1:
+        raise ProbeError("--report: the files differ in --steps, in their held-out frames or in --draw_frames")
     records = _unique_runs(r for p in payloads for r in p["runs"])
     seeds = sorted({r["seed"] for r in records})
     if kinds == {"finetune_sweep"}:

@@ -47,17 +47,27 @@ def parse_frames(text):
     return values
 
 
+def drawn_frames(available, wanted, seed):
+    """`wanted` of range(available) drawn for `seed` (--draw_frames): the first `wanted` of a permutation drawn from
+    default_rng(seed), sorted; so a seed's frames at n are among its frames at any larger n. All when too many."""
+    if wanted is None or wanted >= available:
+        return list(range(available))
+    return sorted(np.random.default_rng(seed).permutation(available)[:wanted].tolist())
+
+
 class FinetuneSetup:
-    """Frames, samples and targets of one config for every number of labelled frames."""
+    """Frames, samples and targets of one config for every number of labelled frames: spread evenly over the train
+    split (the same frames at every seed), or with opts.draw_frames drawn per seed from the whole train split."""
 
     def __init__(self, cfg, data_path, opts, points):
         self.cfg, self.opts = cfg, opts
+        self.draw = bool(getattr(opts, "draw_frames", False))
         self.setups = {}
-        for n in points:
+        for n in ([None] if self.draw else points):
             o = copy.copy(opts)
             o.train_frames = n
             self.setups[n] = ProbeSetup(cfg, data_path, o)
-        first = self.setups[points[0]]
+        first = next(iter(self.setups.values()))
         self.class_names, self.grid = first.class_names, first.grid
         self.val_samples = Samples(first.val)
         self.val_ids = [first.val.frame_id(k) for k in range(len(first.val))]
@@ -66,23 +76,29 @@ class FinetuneSetup:
             if [s.val.frame_id(k) for k in range(len(s.val))] != self.val_ids:
                 raise ProbeError("the held-out frames differ between points")
 
-    def ensure_grid(self, n):
-        setup = self.setups[n]
+    def frames(self, n, seed):
+        """(setup, indices into its train frames) of the run at n labelled frames and `seed`."""
+        if not self.draw:
+            setup = self.setups[n]
+            return setup, list(range(len(setup.train)))
+        setup = self.setups[None]
+        return setup, drawn_frames(len(setup.train), n, seed)
 
+    def ensure_grid(self, setup, idx):
         def check(shape):
             if shape != (setup.grid.height, setup.grid.width):
                 setup.fit_grid(shape)
-            return setup.grid, setup.train_targets, setup.val_truths
+            return setup.grid, [setup.train_targets[i] for i in idx], setup.val_truths
         return check
 
     def run(self, n, seed, ckpt=None):
-        setup = self.setups[n]
+        setup, idx = self.frames(n, seed)
+        samples = self.train_samples[None if self.draw else n].subset(idx)
         modules = build_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
-        result = finetune_once(modules, self.train_samples[n], setup.train_targets, self.val_samples,
+        result = finetune_once(modules, samples, [setup.train_targets[i] for i in idx], self.val_samples,
                                setup.val_truths, setup.grid, self.class_names, seed, self.opts,
-                               ensure_grid=self.ensure_grid(n))
-        result.update(train_frames=len(setup.train), seed=seed,
-                      train_frame_ids=[setup.train.frame_id(k) for k in range(len(setup.train))])
+                               ensure_grid=self.ensure_grid(setup, idx))
+        result.update(train_frames=len(idx), seed=seed, train_frame_ids=[setup.train.frame_id(k) for k in idx])
         return result
 
 
@@ -194,9 +210,10 @@ def plot_sweep(summary, path, title):
 def run_sweep(cfg, data_path, ckpt, opts, seeds):
     points = parse_frames(opts.train_frames)
     setup = FinetuneSetup(cfg, data_path, opts, points)
-    first = setup.setups[points[0]]
-    log(f"fine-tune sweep: labelled frames from {first.data_cfg.DATA_PATH} ({[len(s.train) for s in setup.setups.values()]} "
-        f"of {len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
+    first = next(iter(setup.setups.values()))
+    drawn = "drawn per seed" if setup.draw else "spread evenly"
+    log(f"fine-tune sweep: labelled frames from {first.data_cfg.DATA_PATH} ({points} {drawn}, of "
+        f"{len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
         f"{setup.grid.height} x {setup.grid.width}; {opts.steps} steps of {opts.batch_size} frames, head lr {opts.lr}, "
         f"encoder lr {opts.encoder_lr}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
     records = []
@@ -293,7 +310,9 @@ def run_ablations(base_cfg, data_path, variants, opts, seeds, load_cfg):
         setups[name] = FinetuneSetup(load_cfg(cfg_file), data_path, opts, points)
         if setups[name].val_ids != setups["random"].val_ids:
             raise ProbeError(f"variant {name}: other held-out frames")
-    log(f"ablations: {len(setups['random'].train_samples[n])} labelled frames, {len(setups['random'].val_samples)} "
+    frames = f"{n} labelled frames drawn per seed" if setups["random"].draw else \
+        f"{len(setups['random'].train_samples[n])} labelled frames"
+    log(f"ablations: {frames}, {len(setups['random'].val_samples)} "
         f"held-out frames, {opts.steps} steps, seeds {seeds}, variants {[v[0] for v in variants]} + random")
     records = []
     start = time.time()
