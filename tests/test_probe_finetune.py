@@ -180,6 +180,17 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     assert len({tuple(r["train_frame_ids"]) for r in payload["runs"] if r["point"] == 1}) == 1
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
 
+    for init in ("random", "pretrained"):  # the two inits in separate processes, joined by --report
+        cli.main(common + ["--compare", str(ckpt), "--train_frames", "1,2", "--inits", init,
+                           "--json", str(tmp_path / f"{init}.json")] + tail)
+        assert {r["init"] for r in json.loads((tmp_path / f"{init}.json").read_text())["runs"]} == {init}
+    from pcdet_bevmae.probe.report import report_runs
+    _, joined = report_runs([tmp_path / "random.json", tmp_path / "pretrained.json"])
+    def scores(runs):
+        return {(r["init"], r["point"], r["seed"]): r["probe_map"] for r in runs}
+    assert scores(joined["runs"]) == scores(payload["runs"])        # as when both ran in one process
+    assert [s["difference"] for s in joined["summary"]] == [s["difference"] for s in payload["summary"]]
+
     cli.main(common + ["--random", "--train_frames", "2", "--json", str(tmp_path / "abl.json"),
                        "--variant", "full", DEMO_CFG, str(ckpt), "--variant", "no_token",
                        str(REPO / "cfgs" / "demo" / "ablations" / "no_token.yaml"), str(ckpt)] + tail)

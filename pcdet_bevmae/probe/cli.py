@@ -54,6 +54,9 @@ def build_parser():
                       help="draw the labelled frames per seed from the whole train split (seed s: the first n of a "
                            "permutation drawn from s, the same for both inits); default: n spread evenly, the same "
                            "frames at every seed")
+    tune.add_argument("--inits", default="pretrained,random", choices=["pretrained,random", "pretrained", "random"],
+                      help="the sweep's inits: both (default), or one of them, to run the two in separate processes "
+                           "and join their JSON files with --report")
     tune.add_argument("--steps", type=int, default=60, help="optimizer steps per run, the same for every point")
     tune.add_argument("--encoder_lr", type=float, default=None, help="encoder learning rate (default: --lr / 10)")
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")

@@ -216,19 +216,25 @@ def run_sweep(cfg, data_path, ckpt, opts, seeds):
         f"{len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
         f"{setup.grid.height} x {setup.grid.width}; {opts.steps} steps of {opts.batch_size} frames, head lr {opts.lr}, "
         f"encoder lr {opts.encoder_lr}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
+    inits = [(init, path) for init, path in (("pretrained", ckpt), ("random", None))
+             if init in getattr(opts, "inits", "pretrained,random").split(",")]
     records = []
     start = time.time()
     for n in points:
         for seed in seeds:
-            for init, path in (("pretrained", ckpt), ("random", None)):
+            for init, path in inits:
                 r = _record(setup.run(n, seed, ckpt=path), init)
                 r["point"] = n
                 records.append(r)
                 log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} probe_map {r['probe_map']:.4f} "
                     f"(loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, {r['seconds']:.0f} s)")
-    table, summary = sweep_table(records, points, seeds, setup.class_names)
-    log("")
-    log(table)
+    if len(inits) == 2:
+        table, summary = sweep_table(records, points, seeds, setup.class_names)
+        log("")
+        log(table)
+    else:
+        summary = None
+        log(f"{inits[0][0]} init only: join this file with the other init's by --report for the paired table")
     seconds = time.time() - start
     log(f"time: {seconds:.0f} s for {len(records)} fine-tuning runs")
     payload = {"kind": "finetune_sweep", "ckpt": ckpt, "seeds": seeds, "held_out_frames": setup.val_ids,
@@ -237,7 +243,7 @@ def run_sweep(cfg, data_path, ckpt, opts, seeds):
         Path(opts.json).parent.mkdir(parents=True, exist_ok=True)
         Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
         log(f"wrote {opts.json}")
-    if opts.plot:
+    if opts.plot and summary:
         plot_sweep(summary, opts.plot, f"{len(seeds)} seeds per point; {len(setup.val_samples)} held-out frames; "
                                        f"{opts.steps} steps per run; checkpoint {Path(ckpt).name}")
         log(f"wrote {opts.plot}")
