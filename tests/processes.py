@@ -7,6 +7,7 @@ kills them and warns with their command lines, which name the test's tmp folder)
 import os
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 
@@ -27,6 +28,20 @@ def kill_group(pgid):
         os.killpg(pgid, signal.SIGKILL)
     except (ProcessLookupError, PermissionError):
         pass
+
+
+def kill_at_first_checkpoint(cmd, out, env, timeout=300):
+    """Start a training command and kill -9 its whole group (DataLoader workers too, which a kill of the launcher
+    alone can leave sleeping) as soon as `out`/ckpt/checkpoint_epoch_1.pth exists."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    first = Path(out) / "ckpt" / "checkpoint_epoch_1.pth"
+    deadline = time.time() + timeout
+    while not first.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    kill_group(proc.pid)
+    proc.wait()
+    assert first.exists(), "no checkpoint of epoch 1 before the deadline"
+    assert proc.returncode == -signal.SIGKILL
 
 
 def leftovers(marker):

@@ -3,14 +3,13 @@ with a fixed seed and 0 or 2 DataLoader workers. Weights, optimizer state (its l
 epoch 2 are bit-equal. With fp16 AMP the GradScaler's state is saved and restored."""
 import json
 import os
-import signal
 import subprocess
-import time
 
 import pytest
 import torch
 
 from test_train_cli import load, run, train_cmd, waymo_root  # noqa: F401 (fixture)
+from processes import kill_at_first_checkpoint
 from train_hooks import hooks
 
 BATCH = 2
@@ -40,15 +39,7 @@ def assert_same_state(got, want, where):
 
 
 def kill_after_first_epoch(cmd, out, env):
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
-    first = out / "ckpt" / "checkpoint_epoch_1.pth"
-    deadline = time.time() + 300
-    while not first.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    assert first.exists(), "no checkpoint of epoch 1 before the deadline"
-    os.killpg(proc.pid, signal.SIGKILL)   # the job, DataLoader workers too (a worker orphaned this way can sleep on)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    kill_at_first_checkpoint(cmd, out, env)
     (out / "ckpt" / "checkpoint_epoch_2.pth").unlink(missing_ok=True)  # killed late: resume from epoch 1 all the same
 
 

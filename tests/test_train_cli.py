@@ -1,10 +1,8 @@
 """End-to-end runs of tools/train.py on generated scans: output layout, checkpoints, resume, kill -9, DDP."""
 import os
 import re
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -12,6 +10,7 @@ import torch
 
 import pcdet_bevmae
 from pcdet_bevmae.demo import write_waymo_processed
+from processes import kill_at_first_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
@@ -101,15 +100,7 @@ def test_killed_run_resumes_with_the_same_command(tmp_path, waymo_root):
     out = tmp_path / "run"
     cmd = train_cmd(out, waymo_root, epochs=6)
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
-    first = out / "ckpt" / "checkpoint_epoch_1.pth"
-    deadline = time.time() + 300
-    while not first.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-    assert first.exists(), "no checkpoint before the deadline"
-    os.killpg(proc.pid, signal.SIGKILL)   # the job, DataLoader workers too (a worker orphaned this way can sleep on)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    kill_at_first_checkpoint(cmd, out, env)
 
     log = run(cmd)
     assert re.search(r"resumed from .*checkpoint_epoch_\d\.pth", log)
