@@ -41,7 +41,7 @@ PROBE_SEEDS ?= 3
 # The transfer study (docs/transfer_study.md): disjoint sets of generated scenes (other seeds): unlabelled frames
 # for pre-training, labelled ones (one scene each) for fine-tuning, validation ones that choose, and test ones scored
 # by probe-finetune (test2, fresh for the fourth round, with the labelled frames drawn per seed; test3 for the fifth,
-# FT_TEST=test3; test, the first rounds' set). Two fine-tuning schedules: FT_STEPS (short) and FT_STEPS_LONG (converged).
+# FT_TEST=test3; test4 for the sixth; test, the first rounds' set). Two fine-tuning schedules: FT_STEPS (short) and FT_STEPS_LONG (converged).
 FT_DATA ?= data/finetune
 FT_RUN ?= output/probe_finetune
 FT_PRETRAIN_FRAMES ?= 256
@@ -166,6 +166,8 @@ probe-finetune-data: $(VENV)/.installed-viz
 		--frames_per_sequence 1 --seed 6 --quiet
 	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test3 --num_frames $(FT_TEST_FRAMES) \
 		--frames_per_sequence 1 --seed 7 --quiet
+	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test4 --num_frames $(FT_TEST_FRAMES) \
+		--frames_per_sequence 1 --seed 8 --quiet
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \
