@@ -8,7 +8,7 @@ import torch.multiprocessing as mp
 from easydict import EasyDict
 
 import pcdet_bevmae  # noqa: F401
-from pcdet_bevmae.engine.sync_bn import CPUSyncBatchNorm, convert_sync_batchnorm
+from pcdet_bevmae.models.sync_bn import CPUSyncBatchNorm, convert_sync_batchnorm
 from pcdet_bevmae.models.encoders import VoxelBackBone8x
 
 GRID = np.array([64, 64, 40])

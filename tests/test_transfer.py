@@ -736,24 +736,24 @@ def test_probe_needs_every_backbone_weight_and_converts_in_memory(tmp_path, no_t
     save_checkpoint({"model_state": state}, full)
     model = HandDetector()
     messages = []
-    assert probe_features.load_encoder_weights(model, full, logger=messages.append) == 10
+    assert probe_features.load_probe_encoder(model, full, logger=messages.append) == 10
     assert messages == [f"loaded 10/10 encoder tensors from {full}"]
     assert_hand_loaded(model)
 
     no_vfe = tmp_path / "no_vfe.pth"  # vfe weights may be absent (a parameter-free VFE has none)
     save_checkpoint({"model_state": {k: v for k, v in state.items() if not k.startswith("vfe.")}}, no_vfe)
     model = HandDetector()
-    assert probe_features.load_encoder_weights(model, no_vfe) == 8
+    assert probe_features.load_probe_encoder(model, no_vfe) == 8
     assert_hand_loaded(model, vfe=False)
 
     no_bn = tmp_path / "no_bn.pth"  # every backbone_3d weight must be there
     save_checkpoint({"model_state": {k: v for k, v in state.items() if k != "backbone_3d.1.running_var"}}, no_bn)
     with pytest.raises(probe_features.ProbeError, match=r"1 encoder weights missing and 0 of another shape") as err:
-        probe_features.load_encoder_weights(HandDetector(), no_bn)
+        probe_features.load_probe_encoder(HandDetector(), no_bn)
     assert "  backbone_3d.1.running_var: absent" in str(err.value)
 
     wrong = tmp_path / "wrong.pth"  # an encoder weight of another shape, under any of the three prefixes
     save_checkpoint({"model_state": hand_state()}, wrong)
     with pytest.raises(probe_features.ProbeError, match="0 encoder weights missing and 1 of another shape") as err:
-        probe_features.load_encoder_weights(HandDetector(), wrong)
+        probe_features.load_probe_encoder(HandDetector(), wrong)
     assert "  map_to_bev_module.weight: model (2, 3), checkpoint (2, 4)" in str(err.value)

@@ -25,7 +25,7 @@ from ..schema import load_config, validate_config
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from .optimization import build_optimizer, build_scheduler
-from .sync_bn import convert_sync_batchnorm
+from ..models.sync_bn import convert_sync_batchnorm
 from .trainer import TrainingError, train_model
 
 

@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..engine.sync_bn import synchronizes
+from .sync_bn import synchronizes
 from ..schema import check_bev_decoder
 from .support_batchnorm import SupportBatchNorm
 

@@ -10,8 +10,13 @@ import spconv.pytorch as spconv
 import torch.nn as nn
 
 
+# OpenPCDet's encoder BatchNorm; the VoxelMAE decoder's layers use the same.
+BN_EPS, BN_MOMENTUM = 1e-3, 0.01
+FIRST_LAYER_CHANNELS = 16  # conv_input's output width in both stock encoders
+
+
 def _norm_fn():
-    return partial(nn.BatchNorm1d, eps=1e-3, momentum=0.01)
+    return partial(nn.BatchNorm1d, eps=BN_EPS, momentum=BN_MOMENTUM)
 
 
 def conv_bn_relu(in_channels, out_channels, kernel_size, indice_key, stride=1, padding=0, conv_type="subm",
@@ -55,8 +60,8 @@ class _Encoder8x(nn.Module):
         self.model_cfg = model_cfg
         self.sparse_shape = grid_size[::-1] + [1, 0, 0]
         self.conv_input = spconv.SparseSequential(
-            spconv.SubMConv3d(input_channels, 16, 3, padding=1, bias=False, indice_key="subm1"),
-            _norm_fn()(16),
+            spconv.SubMConv3d(input_channels, FIRST_LAYER_CHANNELS, 3, padding=1, bias=False, indice_key="subm1"),
+            _norm_fn()(FIRST_LAYER_CHANNELS),
             nn.ReLU(),
         )
         last_pad = model_cfg.get("last_pad", 0)

@@ -37,11 +37,12 @@ import torch.nn as nn
 
 from ..schema import check_voxel_decoder
 from .bevmae import BEVMAE
+from .encoders import BN_EPS, BN_MOMENTUM
 from .losses import masked_chamfer
 
 
 def _bn(channels):
-    return nn.BatchNorm1d(channels, eps=1e-3, momentum=0.01)
+    return nn.BatchNorm1d(channels, eps=BN_EPS, momentum=BN_MOMENTUM)
 
 
 def _find_subm_key(tensor):

@@ -216,7 +216,7 @@ def encoder_modules(model):
     return [model.vfe, model.backbone_3d, to_bev]
 
 
-def load_encoder_weights(model, ckpt_path, logger=None):
+def load_probe_encoder(model, ckpt_path, logger=None):
     """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model` (spconv 1.x
     weights converted); every backbone_3d weight must be there with its shape. Returns the number of tensors
     loaded."""

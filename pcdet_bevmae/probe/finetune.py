@@ -25,7 +25,7 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
-from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_encoder_weights
+from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_probe_encoder
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, evaluate
 from .run import predict
@@ -133,7 +133,7 @@ def build_encoder(cfg, dataset, ckpt=None, seed=0, logger=None):
     """The encoder modules: random init from `seed`, then the checkpoint's encoder weights if given."""
     model = build_probe_model(cfg, dataset, seed=seed)
     if ckpt is not None:
-        load_encoder_weights(model, ckpt, logger=logger)
+        load_probe_encoder(model, ckpt, logger=logger)
     modules = encoder_modules(model)
     for module in modules:
         for param in module.parameters():

@@ -13,7 +13,7 @@ import torch
 
 from ..defaults import ENCODER_STRIDES
 from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
-                       file_digest, frame_boxes, freeze, load_encoder_weights, open_frames, probe_data_config)
+                       file_digest, frame_boxes, freeze, load_probe_encoder, open_frames, probe_data_config)
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
 from .targets import BevGrid, build_targets
@@ -114,7 +114,7 @@ class ProbeSetup:
         """(frozen model, cache key) for a checkpoint, or a random init drawn from `seed`."""
         model = build_probe_model(self.cfg, self.train.dataset, seed=seed)
         if ckpt is not None:
-            load_encoder_weights(model, ckpt, logger=log)
+            load_probe_encoder(model, ckpt, logger=log)
             key = "ckpt-" + file_digest(ckpt)
         else:
             key = f"random-seed{seed}"

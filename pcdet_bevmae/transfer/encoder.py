@@ -2,6 +2,7 @@
 from collections import Counter
 
 from ..engine.weights import shape_of, top_module
+from ..models.encoders import FIRST_LAYER_CHANNELS
 
 ENCODER_PREFIXES = ("vfe", "backbone_3d")
 FIRST_LAYER_KEY = "backbone_3d.conv_input.0.weight"
@@ -58,7 +59,7 @@ def describe_encoder(state, prefix="backbone_3d."):
     else:
         name, bias = "unknown layout", None
     first = shape_of(state.get(f"{prefix}conv_input.0.weight"))
-    layout = kernel_layout(first, 16)
+    layout = kernel_layout(first, FIRST_LAYER_CHANNELS)
     in_channels = {"krsc": first[-1], "spconv1": first[3]}.get(layout) if first else None
     return {"name": name, "bias": bias, "in_channels": in_channels, "layout": layout, "num_keys": len(keys)}
 

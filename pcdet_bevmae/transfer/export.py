@@ -5,6 +5,7 @@ import torch
 
 from ..engine.checkpoint import load_checkpoint, save_checkpoint
 from ..engine.weights import top_module
+from ..models.encoders import FIRST_LAYER_CHANNELS
 from ..version import __version__
 from .encoder import (FIRST_LAYER_KEY, XYZ, TransferError, describe_encoder, format_encoder, group_keys,
                       input_channel_order, kernel_layout)
@@ -31,10 +32,10 @@ def _backbone_of(ckpt, source):
     if first is None:
         raise TransferError(f"{ckpt}: {FIRST_LAYER_KEY} is missing; not a stock VoxelBackBone8x / "
                             "VoxelResBackBone8x encoder")
-    layout = kernel_layout(tuple(first.shape), 16)
+    layout = kernel_layout(tuple(first.shape), FIRST_LAYER_CHANNELS)
     if layout is None:
-        raise TransferError(f"{FIRST_LAYER_KEY} has shape {tuple(first.shape)}: neither KRSC [16,3,3,3,C] nor "
-                            "spconv 1.x [3,3,3,C,16]")
+        raise TransferError(f"{FIRST_LAYER_KEY} has shape {tuple(first.shape)}: neither KRSC "
+                            f"[{FIRST_LAYER_CHANNELS},3,3,3,C] nor spconv 1.x [3,3,3,C,{FIRST_LAYER_CHANNELS}]")
     return backbone, 4 if layout == "krsc" else 3
 
 
