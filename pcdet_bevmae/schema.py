@@ -3,7 +3,7 @@ the cross-checks between the data and model sections. `load_config` is the one e
 from .config import ConfigError, cfg_from_list, cfg_from_yaml_file
 from .defaults import (AMP_DEFAULTS, AMP_DTYPE_NAMES, COLUMNS_DATASETS, COORD_TARGETS, DECODER_DEFAULTS,
                        DECODER_KEYS, DECODER_TYPES, DENSITY_TARGETS, ENCODER_STRIDES, FOLDER_DEFAULTS, LOSS_DEFAULTS,
-                       MASKING_DEFAULTS, MASKING_KEYS, MASKING_STEPS, PICTURE_DEFAULTS,
+                       MAP_TO_BEV_DEFAULTS, MASKING_DEFAULTS, MASKING_KEYS, MASKING_STEPS, PICTURE_DEFAULTS,
                        TRANSFORMER_DEFAULTS, VFE_DEFAULTS, VFE_KEYS, VFE_NAMES, VOXEL_DECODER_DEFAULTS,
                        VOXEL_MASKING_DEFAULTS, VOXEL_MASKING_KEYS)
 
@@ -286,7 +286,8 @@ def validate_config(cfg):
                           f"{list(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)}; set TOKEN_DIM: {num_features} "
                           "or remove it")
 
-    num_bev_features = int(model_cfg.get("MAP_TO_BEV", {}).get("NUM_BEV_FEATURES", 256))
+    num_bev_features = int(model_cfg.get("MAP_TO_BEV", {}).get("NUM_BEV_FEATURES",
+                                                                 MAP_TO_BEV_DEFAULTS["NUM_BEV_FEATURES"]))
     check_bev_decoder(model_cfg.setdefault("DECODER", {}), num_bev_features)
     loss = check_loss(model_cfg)
     if loss.W_COORD == 0 and loss.W_DENSITY == 0:

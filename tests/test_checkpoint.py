@@ -8,9 +8,10 @@ from torch import nn
 
 import pcdet_bevmae
 from pcdet_bevmae.engine import checkpoint as ckpt
+from pcdet_bevmae.transfer import load_pretrained
 from pcdet_bevmae.engine.checkpoint import (
     CheckpointError, checkpoint_files, checkpoint_state, find_resume_checkpoint, load_checkpoint,
-    load_model_state, load_pretrained, prune_checkpoints, save_checkpoint,
+    load_model_state, prune_checkpoints, save_checkpoint,
 )
 
 
@@ -153,7 +154,7 @@ def test_load_pretrained_report_and_strict(tmp_path, caplog):
     target = Net(head_out=3, extra="neck")
     head_before = target.head.weight.detach().clone()
     with caplog.at_level(logging.INFO):
-        report = load_pretrained(target, path)
+        report = load_pretrained(target, path, policy="report", prefixes=None)
     messages = [r.getMessage() for r in caplog.records]
 
     backbone_keys = [k for k in source.state_dict() if k.startswith("backbone_3d.")]
@@ -164,7 +165,7 @@ def test_load_pretrained_report_and_strict(tmp_path, caplog):
     assert report.unexpected == ["decoder.weight", "decoder.bias"]
     assert report.per_prefix == {"backbone_3d": (7, 7), "head": (0, 2), "neck": (0, 2)}
     assert "backbone_3d: 7/7" in messages and "head: 0/2" in messages
-    assert messages[-1] == "==> Done (loaded 7/11)"
+    assert "==> Done (loaded 7/11)" in messages
     assert any("head.weight" in m and "(3, 8)" in m and "(2, 8)" in m for m in messages)
     for key in backbone_keys:
         torch.testing.assert_close(target.state_dict()[key], source.state_dict()[key], rtol=0, atol=0)
@@ -173,14 +174,14 @@ def test_load_pretrained_report_and_strict(tmp_path, caplog):
     fresh = Net(head_out=3)
     fresh_backbone = fresh.backbone_3d[0].weight.detach().clone()
     with pytest.raises(ValueError) as err:
-        load_pretrained(fresh, path, strict=True)
+        load_pretrained(fresh, path, policy="strict", prefixes=None)
     message = str(err.value)
     assert "head.weight" in message and "(3, 8)" in message and "(2, 8)" in message
     assert "head.bias" in message and "backbone_3d" not in message
     # Strict failure leaves the model untouched.
     torch.testing.assert_close(fresh.backbone_3d[0].weight.detach(), fresh_backbone, rtol=0, atol=0)
 
-    report = load_pretrained(fresh, path, strict=True, report_prefixes=["backbone_3d"])
+    report = load_pretrained(fresh, path, policy="strict", prefixes=["backbone_3d"])
     assert report.per_prefix == {"backbone_3d": (7, 7)}
 
 
@@ -188,7 +189,7 @@ def test_load_pretrained_bare_state_dict(tmp_path):
     source = Net()
     torch.save(source.state_dict(), tmp_path / "bare.pth")
     target = Net()
-    report = load_pretrained(target, tmp_path / "bare.pth", strict=True)
+    report = load_pretrained(target, tmp_path / "bare.pth", policy="strict", prefixes=None)
     assert len(report.loaded) == len(target.state_dict())
     torch.testing.assert_close(target.head.weight, source.head.weight, rtol=0, atol=0)
 
@@ -230,3 +231,10 @@ def test_checkpoint_carries_the_resolved_config_as_plain_values(tmp_path):
     assert raw["encoder_class"] == "Identity" and raw["package_version"] == pcdet_bevmae.__version__
     del model.backbone_3d
     assert checkpoint_state(model, cfg=cfg)["encoder_class"] == "VoxelBackBone8x"  # else the config's name
+
+
+def test_load_pretrained_names_the_policies(tmp_path):
+    path = tmp_path / "net.pth"
+    save_checkpoint(checkpoint_state(Net(), epoch=0, it=0), path)
+    with pytest.raises(ValueError, match="policy 'loose'"):
+        load_pretrained(Net(), path, policy="loose")

@@ -16,7 +16,8 @@ import pytest
 import torch
 from easydict import EasyDict
 
-from pcdet_bevmae.engine.checkpoint import load_checkpoint, load_pretrained
+from pcdet_bevmae.engine.checkpoint import load_checkpoint
+from pcdet_bevmae.transfer import load_pretrained
 from pcdet_bevmae.models import BACKBONES_3D
 
 from test_probe import _demo_cfg, _opts, tiny_scenes  # noqa: F401 (tiny_scenes: a fixture)
@@ -111,7 +112,7 @@ def test_pretrained_model_loads_the_encoder_and_names_the_rest(official, tmp_pat
             messages.append(msg % args)
         warning = info
 
-    report = load_pretrained(model, path, logger=Log())
+    report = load_pretrained(model, path, policy="report", prefixes=None, logger=Log())
     after = model.state_dict()
     for key in encoder_keys(model_state):
         assert torch.equal(after[key], model_state[key]), key

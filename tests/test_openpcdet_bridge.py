@@ -44,7 +44,7 @@ from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo import write_folder, write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS, bev_mae_masking  # noqa: E402
-from pcdet_bevmae.transfer import PretrainedLoadError, load_encoder_weights  # noqa: E402
+from pcdet_bevmae.transfer import PretrainedLoadError, load_pretrained  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 try:
@@ -328,7 +328,7 @@ def test_loading_into_stock_target(target, target_ckpts):
 
     model = stock_detector(target)
     logger, lines = logger_with_lines("ours")
-    load_encoder_weights(model, ckpt, logger=logger)
+    load_pretrained(model, ckpt, logger=logger)
     report = [line for line in lines if ":" in line and "/" in line and " " not in line.split(":")[0]]
     print("  reporting loader: " + "; ".join(report) + "; " + lines[-1])
     assert lines[-1] == f"==> Done (loaded {stock_done})"
@@ -347,7 +347,7 @@ def test_wrong_layout_is_silent_in_openpcdet_and_loud_here(target_ckpts):
     print("OpenPCDet, Res checkpoint into centerpoint_without_resnet:", lines[-1])
     assert lines[-1] == "==> Done (loaded 25/209)"
     with pytest.raises(PretrainedLoadError, match="48 weights not updated") as err:
-        load_encoder_weights(stock_detector("cfgs/waymo_models/centerpoint_without_resnet.yaml"), ckpt,
+        load_pretrained(stock_detector("cfgs/waymo_models/centerpoint_without_resnet.yaml"), ckpt,
                              logger=logger_with_lines("loud")[0])
     assert "backbone_3d.conv1.0.0.weight: expected shape (16, 3, 3, 3, 16), found absent" in str(err.value)
 

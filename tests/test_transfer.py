@@ -17,14 +17,14 @@ from torch import nn
 
 from pcdet_bevmae.compat import finetune, openpcdet
 from pcdet_bevmae.config import cfg_from_yaml_file
-from pcdet_bevmae.engine.checkpoint import checkpoint_state, load_model_state, load_pretrained, save_checkpoint
+from pcdet_bevmae.engine.checkpoint import checkpoint_state, load_model_state, save_checkpoint
 from pcdet_bevmae.models import BACKBONES_3D, BEVMAE, build_network
 from pcdet_bevmae.models.vfe import MeanVFE
 from pcdet_bevmae.probe import features as probe_features
 from pcdet_bevmae.schema import validate_config
 from pcdet_bevmae.transfer import (
     FIRST_LAYER_KEY, PretrainedLoadError, TransferError, check_transfer, describe_encoder, export_backbone,
-    input_channel_order, load_encoder_weights, plan_transfer, spconv_weight_keys,
+    input_channel_order, load_pretrained, plan_transfer, spconv_weight_keys,
 )
 
 from conftest import DetectorDataset  # noqa: E402
@@ -434,7 +434,7 @@ def capture():
 def test_reporting_loader_reports_per_module(ckpts):
     model = TinyDetector()
     logger, lines = capture()
-    report = load_encoder_weights(model, ckpts["res"], logger=logger)
+    report = load_pretrained(model, ckpts["res"], logger=logger)
     source = ckpts["res_model"].state_dict()
     assert all(torch.equal(v, source[k]) for k, v in model.state_dict().items() if k.startswith("backbone_3d."))
     assert "global_step: 1/1" in lines and "dense_head: 0/2" in lines and "backbone_3d: 142/142" in lines
@@ -447,7 +447,7 @@ def test_reporting_loader_strict_failure_names_every_weight(ckpts):
     before = {k: v.clone() for k, v in model.state_dict().items()}
     logger, _ = capture()
     with pytest.raises(PretrainedLoadError) as err:
-        load_encoder_weights(model, ckpts["nobias"], logger=logger)
+        load_pretrained(model, ckpts["nobias"], logger=logger)
     text = str(err.value)
     assert "16 weights not updated from " + str(ckpts["nobias"]) in text
     assert "backbone_3d.conv1.0.conv1.bias: expected shape (16,), found absent" in text
@@ -460,7 +460,7 @@ def test_reporting_loader_strict_failure_shape(ckpts, tmp_path):
     xyz = tmp_path / "xyz.pth"
     export_backbone(ckpts["res"], xyz, keep_features=["x", "y", "z"], feature_list=WAYMO_FEATURES, out=lambda _: None)
     with pytest.raises(PretrainedLoadError) as err:
-        load_encoder_weights(TinyDetector(), xyz, logger=capture()[0])
+        load_pretrained(TinyDetector(), xyz, logger=capture()[0])
     assert f"{FIRST_LAYER_KEY}: expected shape (16, 3, 3, 3, 5), found (16, 3, 3, 3, 3)" in str(err.value)
     assert "--keep_features" in str(err.value)
 
@@ -468,7 +468,7 @@ def test_reporting_loader_strict_failure_shape(ckpts, tmp_path):
 def test_reporting_loader_not_strict_loads_what_matches(ckpts):
     model = TinyDetector()
     logger, lines = capture()
-    report = load_encoder_weights(model, ckpts["nobias"], logger=logger, strict=False)
+    report = load_pretrained(model, ckpts["nobias"], policy="report", logger=logger)
     assert "backbone_3d: 126/142" in lines and len(report.loaded) == 127
     assert any("keep their initial values" in line for line in lines)
 
@@ -476,7 +476,7 @@ def test_reporting_loader_not_strict_loads_what_matches(ckpts):
 def test_reporting_loader_converts_spconv1(ckpts):
     model = TinyDetector()
     logger, lines = capture()
-    load_encoder_weights(model, ckpts["spconv1"], logger=logger)
+    load_pretrained(model, ckpts["spconv1"], logger=logger)
     source = ckpts["res_model"].state_dict()
     assert all(torch.equal(v, source[k]) for k, v in model.state_dict().items() if k.startswith("backbone_3d."))
     assert sum(line.startswith("Converted backbone_3d.") for line in lines) == 21
@@ -693,7 +693,7 @@ def test_detector_loader_converts_in_memory_and_reports_per_module(hand_ckpt, no
     before = sorted(os.listdir(hand_ckpt.parent))
     model = HandDetector()
     logger, lines = capture()
-    report = load_encoder_weights(model, hand_ckpt, logger=logger)
+    report = load_pretrained(model, hand_ckpt, logger=logger)
     assert lines == [f"==> Loading pre-trained weights from {hand_ckpt} (version: hand)",
                      "map_to_bev_module: 1/2", "dense_head: 0/2", CONVERTED_LINE, "vfe: 2/2", "backbone_3d: 6/6",
                      *NOT_UPDATED_LINES]
@@ -706,14 +706,15 @@ def test_pretraining_loader_converts_in_memory_and_reports_every_module(hand_ckp
     monkeypatch.setattr(torch, "save", lambda *a, **k: pytest.fail("the loader saved a file"))
     model = HandDetector()
     logger, lines = capture()
-    report = load_pretrained(model, hand_ckpt, logger=logger)
-    assert lines == [CONVERTED_LINE, "vfe: 2/2", "backbone_3d: 6/6", "map_to_bev_module: 1/2", "dense_head: 0/2",
-                     *NOT_UPDATED_LINES]
+    report = load_pretrained(model, hand_ckpt, policy="report", prefixes=None, logger=logger)
+    assert lines == [f"==> Loading pre-trained weights from {hand_ckpt} (version: hand)", CONVERTED_LINE,
+                     "vfe: 2/2", "backbone_3d: 6/6", "map_to_bev_module: 1/2", "dense_head: 0/2", *NOT_UPDATED_LINES,
+                     "3 weights of vfe, backbone_3d, map_to_bev_module, dense_head keep their initial values"]
     assert_hand_loaded(model)
     assert report.mismatched == [("map_to_bev_module.weight", (2, 3), (2, 4))]
     assert report.missing == ["dense_head.weight", "dense_head.bias"]
     with pytest.raises(ValueError, match="3 weights not updated from"):
-        load_pretrained(HandDetector(), hand_ckpt, logger=logger, strict=True)
+        load_pretrained(HandDetector(), hand_ckpt, policy="strict", prefixes=None, logger=logger)
 
 
 def test_resume_converts_in_memory_and_stays_exact(tmp_path, no_temp_files):

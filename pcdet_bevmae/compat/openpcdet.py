@@ -286,11 +286,11 @@ def _collate_batch(batch_list, _unused=False):
 
 def use_reporting_loader(pretrained_path, strict=True):
     """In this process, route `load_params_from_file(<pretrained_path>)` of every OpenPCDet detector through
-    `transfer.load_encoder_weights` (per-module report, loud failure on the encoder unless strict=False).
+    `transfer.load_pretrained` (per-module report; policy strict: loud failure on the encoder, else report).
     Loads of other files (resume, evaluation) stay OpenPCDet's. Returns a function that undoes it."""
     from pcdet.models.detectors.detector3d_template import Detector3DTemplate
 
-    from ..transfer import load_encoder_weights
+    from ..transfer import load_pretrained
 
     register()
     current = Detector3DTemplate.__dict__["load_params_from_file"]
@@ -299,7 +299,7 @@ def use_reporting_loader(pretrained_path, strict=True):
 
     def load_params_from_file(self, filename, logger, to_cpu=False, pre_trained_path=None):
         if pre_trained_path is None and os.path.realpath(filename) == wanted:
-            return load_encoder_weights(self, filename, logger=logger, strict=strict)
+            return load_pretrained(self, filename, policy="strict" if strict else "report", logger=logger)
         return original(self, filename, logger, to_cpu=to_cpu, pre_trained_path=pre_trained_path)
 
     setattr(load_params_from_file, _MARK, original)

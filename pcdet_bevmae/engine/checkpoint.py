@@ -1,8 +1,9 @@
 """Saving, finding and loading checkpoints.
 
 A checkpoint holds only tensors and plain Python values, so `torch.load(path, weights_only=True)`
-reads it without running any pickled code. Weights load into a model through `weights.plan_transfer` /
-`weights.apply_plan`, the one matching of names, shapes and spconv 1.x layouts.
+reads it without running any pickled code. A resume loads through `weights.plan_transfer` / `weights.apply_plan`,
+the one matching of names, shapes and spconv 1.x layouts; pre-trained weights load through
+`transfer.load_pretrained`, which reads them with `read_weights`.
 """
 import logging
 import os
@@ -16,7 +17,7 @@ import torch
 
 from ..version import __version__
 from .provenance import provenance
-from .weights import apply_plan, load_planned, plan_transfer, spconv_weight_keys, unwrap_model
+from .weights import apply_plan, plan_transfer, spconv_weight_keys, unwrap_model
 
 _LOG = logging.getLogger(__name__)
 _EPOCH_FILE = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
@@ -219,18 +220,10 @@ def load_model_state(model, state_dict, strict=True, logger=None):
     return result
 
 
-def load_pretrained(model, filename, logger=None, strict=False, report_prefixes=None):
-    """Copy the tensors of `filename` whose name and shape match into `model` (spconv 1.x weights converted).
-
-    Per top-level module prefix (all of the model's unless `report_prefixes` is given) logs
-    loaded/total; with strict=True raises ValueError, before changing the model, when a key under
-    those prefixes would not be updated.
-    """
-    model = unwrap_model(model)
+def read_weights(filename):
+    """(state dict, version) of a file holding a checkpoint's `model_state` or a bare state dict."""
     raw = _read(filename, "cpu")
-    source = raw["model_state"] if isinstance(raw, dict) and "model_state" in raw else raw
-    if not isinstance(source, dict):
+    state = raw["model_state"] if isinstance(raw, dict) and "model_state" in raw else raw
+    if not isinstance(state, dict):
         raise CheckpointError(os.fspath(filename), "holds neither 'model_state' nor a state dict")
-    plan = plan_transfer(model.state_dict(), source, spconv_weight_keys(model))
-    return load_planned(model, plan, source, filename, logger=logger, strict=strict,
-                        report_prefixes=report_prefixes)
+    return state, raw.get("version") if state is not raw else None

@@ -21,11 +21,12 @@ import torch
 from ..config import ConfigError, log_config_to_file, project_root
 from ..defaults import DATA_DEFAULTS, MASKING_STEPS
 from ..models.amp import keep_input_layer_fp32, training_amp
+from ..models.sync_bn import convert_sync_batchnorm
 from ..schema import load_config, validate_config
-from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state, load_pretrained
+from ..transfer.load import load_pretrained
+from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from .optimization import build_optimizer, build_scheduler
-from ..models.sync_bn import convert_sync_batchnorm
 from .trainer import TrainingError, train_model
 
 
@@ -206,7 +207,7 @@ def resume(args, run, model, optimizer, scaler=None):
     """(start epoch, start iteration): the pre-trained weights, then the checkpoint of --ckpt or the newest
     readable one of the run's ckpt/ folder, if any (weights, optimizer and, with fp16 AMP, GradScaler state)."""
     if args.pretrained_model:
-        load_pretrained(model, args.pretrained_model, logger=run.logger)
+        load_pretrained(model, args.pretrained_model, policy="report", prefixes=None, logger=run.logger)
     if args.ckpt:
         path, state = args.ckpt, load_checkpoint(args.ckpt)
     else:

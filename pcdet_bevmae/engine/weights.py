@@ -1,20 +1,16 @@
 """The one way the weights of a state dict are matched to a model and loaded into it, in memory.
 
 `plan_transfer` says, for every weight of a model, whether a state dict updates it (same name and shape, or a
-spconv 1.x layout that converts) and why not otherwise; `apply_plan` loads a plan; `load_planned` reports a plan
-per module, refuses it or loads it. Every load goes through them: `checkpoint.load_pretrained`
-(--pretrained_model), `checkpoint.load_model_state` (resume), `transfer.load_encoder_weights` (fine-tuning),
-`transfer.check_transfer`, and the probe's encoder.
+spconv 1.x layout that converts) and why not otherwise; `apply_plan` loads a plan. Every load goes through them:
+`checkpoint.load_model_state` (resume), `transfer.load_pretrained` (every load of pre-trained weights) and
+`transfer.check_transfer` (a report, no load).
 """
-import logging
-import os
 from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-_LOG = logging.getLogger(__name__)
 SPCONV1_TO_NATIVE = "spconv 1.x [kD,kH,kW,in,out] -> [kD,kH,kW,out,in]"
 SPCONV1_TO_KRSC = "spconv 1.x [kD,kH,kW,in,out] -> KRSC [out,kD,kH,kW,in]"
 
@@ -133,52 +129,3 @@ def apply_plan(model, plan, source, everything=False, strict=False):
         if hasattr(source, "_metadata"):  # per-module versions, which load_state_dict reads
             values._metadata = source._metadata
     return model.load_state_dict(values, strict=strict)
-
-
-@dataclass
-class LoadReport:
-    loaded: list = field(default_factory=list)
-    missing: list = field(default_factory=list)
-    mismatched: list = field(default_factory=list)  # (key, expected_shape, found_shape)
-    unexpected: list = field(default_factory=list)
-    per_prefix: dict = field(default_factory=dict)  # prefix -> (loaded, total)
-
-
-def _log_plan(plan, report, prefixes, logger):
-    for entry in plan.with_status("convert"):
-        logger.info("Converted %s from %s to %s (%s)", entry.key, entry.found, entry.expected, entry.note)
-    for prefix, counts in plan.per_prefix(prefixes).items():
-        report.per_prefix[prefix] = counts
-        (logger.info if counts[1] else logger.warning)("%s: %d/%d", prefix, *counts)
-    for entry in plan.not_updated():
-        logger.info("Not updated weight %s: expected shape %s, found %s",
-                    entry.key, entry.expected, "absent" if entry.status == "missing" else entry.found)
-    if report.unexpected:
-        logger.info("Ignored %d checkpoint keys not in the model: %s",
-                    len(report.unexpected), ", ".join(report.unexpected))
-
-
-def load_planned(model, plan, source, filename, logger=None, strict=False, report_prefixes=None):
-    """Report a plan and load it into `model`: the steps every load of pre-trained weights shares.
-
-    Logs each spconv 1.x conversion, loaded/total per top-level module (all of the model's unless
-    `report_prefixes` is given), each weight not updated and the checkpoint keys the model lacks; with
-    strict=True raises ValueError, before changing the model, when a key under those prefixes would not be
-    updated. `filename` only names the checkpoint in the messages.
-    """
-    logger = logger or _LOG
-    report = LoadReport(loaded=[e.key for e in plan.entries if e.updated],
-                        missing=[e.key for e in plan.with_status("missing")],
-                        mismatched=[(e.key, e.expected, e.found) for e in plan.with_status("mismatch")],
-                        unexpected=[k for k, _ in plan.unexpected])
-    prefixes = report_prefixes if report_prefixes is not None else list(plan.per_prefix())
-    _log_plan(plan, report, prefixes, logger)
-    not_updated = plan.not_updated(prefixes)
-    if strict and not_updated:
-        lines = [f"  {e.key}: expected shape {e.expected}, found {'absent' if e.status == 'missing' else e.found}"
-                 for e in not_updated]
-        header = f"{len(not_updated)} weights not updated from {os.fspath(filename)}:"
-        raise ValueError("\n".join([header] + lines))
-    apply_plan(model, plan, source)
-    logger.info("==> Done (loaded %d/%d)", len(report.loaded), len(plan.entries))
-    return report

@@ -26,13 +26,12 @@ import torch
 
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
-from ..engine.checkpoint import load_checkpoint
+from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS
 from ..engine.trainer import load_data_to_device
-from ..engine.weights import apply_plan, plan_transfer, spconv_weight_keys, top_module
-from ..schema import MASKING_STEPS
+from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
+from ..transfer.load import load_pretrained
 
 MASKING_STEP_NAMES = tuple(MASKING_STEPS.values())
-ENCODER_PREFIXES = ("vfe", "backbone_3d", "map_to_bev_module")
 
 
 class ProbeError(ValueError):
@@ -212,29 +211,21 @@ def encoder_modules(model):
     if to_bev is None:
         from easydict import EasyDict
 
-        to_bev = HeightCompression(EasyDict(NAME="HeightCompression", NUM_BEV_FEATURES=256))
+        to_bev = HeightCompression(EasyDict(MAP_TO_BEV_DEFAULTS))
     return [model.vfe, model.backbone_3d, to_bev]
 
 
 def load_probe_encoder(model, ckpt_path, logger=None):
-    """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model` (spconv 1.x
-    weights converted); every backbone_3d weight must be there with its shape. Returns the number of tensors
-    loaded."""
-    state = load_checkpoint(ckpt_path)["model_state"]
-    wanted = {k: v for k, v in model.state_dict().items() if top_module(k) in ENCODER_PREFIXES}
-    plan = plan_transfer(wanted, state, spconv_weight_keys(model))
-    missing = [e.key for e in plan.with_status("missing", prefixes=("backbone_3d",))]
-    mismatched = [(e.key, e.expected, e.found) for e in plan.with_status("mismatch")]
-    if missing or mismatched:
-        lines = [f"  {k}: absent" for k in missing[:5]] + [f"  {k}: model {a}, checkpoint {b}"
-                                                          for k, a, b in mismatched[:5]]
-        raise ProbeError(f"{ckpt_path}: {len(missing)} encoder weights missing and {len(mismatched)} of another "
-                         "shape; the checkpoint does not fit the encoder of --cfg_file:\n" + "\n".join(lines))
-    apply_plan(model, plan, state)
-    loaded = sum(e.updated for e in plan.entries)
+    """Copy the encoder weights (vfe., backbone_3d., map_to_bev_module.) of a checkpoint into `model` through the
+    encoder-only policy of `transfer.load_pretrained`. Returns the number of tensors loaded."""
+    try:
+        report = load_pretrained(model, ckpt_path, policy="encoder-only", prefixes=BEV_ENCODER_PREFIXES)
+    except PretrainedLoadError as err:
+        raise ProbeError(f"{err}\n(the encoder of --cfg_file)") from None
     if logger is not None:
-        logger(f"loaded {loaded}/{len(wanted)} encoder tensors from {ckpt_path}")
-    return loaded
+        total = sum(n for _, n in report.per_prefix.values())
+        logger(f"loaded {len(report.loaded)}/{total} encoder tensors from {ckpt_path}")
+    return len(report.loaded)
 
 
 def freeze(model):

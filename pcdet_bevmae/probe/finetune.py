@@ -195,8 +195,8 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     start = time.time()
     num_classes = len(class_names)
     torch.manual_seed(seed)
-    head = ProbeHead(modules[-1].num_bev_features if hasattr(modules[-1], "num_bev_features") else 256,
-                     num_classes, hidden=opts.hidden, predict_offset=not opts.no_offset)
+    head = ProbeHead(modules[-1].num_bev_features, num_classes, hidden=opts.hidden,
+                     predict_offset=not opts.no_offset)
     net = FinetuneNet(modules, head)
     feats = recalibrate_bn(net, train_samples, opts.batch_size)
     if feats.shape[1] != head.conv1.in_channels:

@@ -4,7 +4,11 @@ from collections import Counter
 from ..engine.weights import shape_of, top_module
 from ..models.encoders import FIRST_LAYER_CHANNELS
 
-ENCODER_PREFIXES = ("vfe", "backbone_3d")
+# The top-level modules of a detector's encoder (what fine-tuning must load), and with its BEV map (what the
+# probe reads). backbone_3d always has weights; a parameter-free VFE or map-to-BEV has none.
+BACKBONE_PREFIX = "backbone_3d"
+ENCODER_PREFIXES = ("vfe", BACKBONE_PREFIX)
+BEV_ENCODER_PREFIXES = ENCODER_PREFIXES + ("map_to_bev_module",)
 FIRST_LAYER_KEY = "backbone_3d.conv_input.0.weight"
 XYZ = ("x", "y", "z")
 
