@@ -4,7 +4,9 @@ stride, and the target coordinates of masked points and their inverse.
 - A point lies in the voxel floor((p - min) / v), computed in float32 as spconv's voxelizer assigns points.
 - The voxel grid has round((max - min) / v) voxels per axis (OpenPCDet's DataProcessor rule).
 - A BEV cell is `stride` x `stride` voxels (the encoder's BEV stride, 8 for the stock encoders); the cell grid
-  is ceil(grid / stride) per side, the size of the encoder's BEV map (three stride-2 padded convs).
+  is ceil(grid / stride) per side, the size of the encoder's BEV map (three stride-2 padded convs). The probe's
+  cells are float64 and sized from the map the encoder gave; a position's float cell coordinates are
+  (x - x_min) / cell_x in float64 either way.
 - Targets are offsets of a point to the centre of its cell (or fine voxel, for VoxelMAE), divided by a per-axis
   scale (`COORD_TARGETS` in defaults.py): the cell size and the range's height (`normalized`; VoxelMAE: the voxel
   size), the cell's (voxel's) x size on all three axes (`isotropic`), or 1 (`absolute`, metres). A cell's centre
@@ -71,15 +73,18 @@ def cells_per_side(grid_size, stride):
 
 @dataclass(frozen=True)
 class BevCells:
-    """The BEV cells of a voxel grid: `stride` x `stride` voxels each, row index y, column index x."""
-    point_cloud_range: np.ndarray   # float32 [6]
-    voxel_size: np.ndarray          # float32 [3]
+    """The BEV cells of a voxel grid: `stride` x `stride` voxels each, row index y, column index x. The masking
+    step's are float32 (spconv's voxelizer); the probe's are float64, `map_shape` as the encoder's map has it."""
+    point_cloud_range: np.ndarray   # [6], float32 unless built with another dtype
+    voxel_size: np.ndarray          # [3]
     stride: int
+    map_shape: tuple = None         # (H, W); None: the cells of the voxel grid
 
     @classmethod
-    def of(cls, point_cloud_range, voxel_size, stride):
-        return cls(np.asarray(point_cloud_range, dtype=np.float32), np.asarray(voxel_size, dtype=np.float32),
-                   int(stride))
+    def of(cls, point_cloud_range, voxel_size, stride, shape=None, dtype=np.float32):
+        shape = None if shape is None else (int(shape[0]), int(shape[1]))
+        return cls(np.asarray(point_cloud_range, dtype=dtype), np.asarray(voxel_size, dtype=dtype), int(stride),
+                   shape)
 
     @property
     def grid_size(self):
@@ -88,17 +93,57 @@ class BevCells:
     @property
     def shape(self):
         """(H, W): rows along y, columns along x, as the encoder's BEV map."""
+        if self.map_shape is not None:
+            return self.map_shape
         width, height = cells_per_side(self.grid_size, self.stride)
         return height, width
 
     @property
+    def height(self):
+        return self.shape[0]
+
+    @property
+    def width(self):
+        return self.shape[1]
+
+    @property
+    def x_min(self):
+        return float(self.point_cloud_range[0])
+
+    @property
+    def y_min(self):
+        return float(self.point_cloud_range[1])
+
+    @property
+    def cell_x(self):
+        return float(self.cell_size[0])
+
+    @property
+    def cell_y(self):
+        return float(self.cell_size[1])
+
+    def cell_of(self, x, y):
+        """Float cell coordinates (fx, fy) of metric positions, in float64."""
+        return ((np.asarray(x, np.float64) - self.x_min) / self.cell_x,
+                (np.asarray(y, np.float64) - self.y_min) / self.cell_y)
+
+    def to_metric(self, fx, fy):
+        """Metric (x, y) of float cell coordinates, in float64: the inverse of `cell_of`."""
+        return (self.x_min + np.asarray(fx, np.float64) * self.cell_x,
+                self.y_min + np.asarray(fy, np.float64) * self.cell_y)
+
+    def inside(self, x, y):
+        fx, fy = self.cell_of(x, y)
+        return (fx >= 0) & (fx < self.width) & (fy >= 0) & (fy < self.height)
+
+    @property
     def cell_size(self):
-        """float32 [2] (dx, dy) in metres."""
+        """[2] (dx, dy) in metres, of the cells' dtype."""
         return self.voxel_size[:2] * self.stride
 
     @property
     def centre_height(self):
-        """The z of every cell centre: the middle of the range's height (float32)."""
+        """The z of every cell centre: the middle of the range's height (of the cells' dtype)."""
         return (self.point_cloud_range[2] + self.point_cloud_range[5]) / 2
 
     def centres(self, cell_y, cell_x, dtype=np.float32):

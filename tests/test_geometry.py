@@ -58,6 +58,52 @@ def test_cell_centres_and_targets_by_hand():
         np.testing.assert_allclose(got, [expected], rtol=1e-5, err_msg=name)
 
 
+def old_probe_grid(point_cloud_range, voxel_size, stride):
+    """(x_min, y_min, cell_x, cell_y) as the probe's grid computed them: float64 of the given values."""
+    pcr = np.asarray(point_cloud_range, dtype=np.float64)
+    voxel = np.asarray(voxel_size, dtype=np.float64)
+    return float(pcr[0]), float(pcr[1]), float(voxel[0] * stride), float(voxel[1] * stride)
+
+
+@pytest.mark.parametrize("pcr, voxel", [
+    (np.array([-75.2, -75.2, -2, 75.2, 75.2, 4], dtype=np.float32), [0.1, 0.1, 0.15]),   # a dataset's float32 range
+    ([-54.0, -54.0, -5.0, 54.0, 54.0, 3.0], [0.075, 0.075, 0.2]),
+    (RANGE, np.array(VOXEL, dtype=np.float32))])
+def test_float64_cells_compute_as_the_probe_grid_did(pcr, voxel):
+    x_min, y_min, cell_x, cell_y = old_probe_grid(pcr, voxel, 8)
+    cells = BevCells.of(pcr, voxel, 8, dtype=np.float64)
+    assert (cells.x_min, cells.y_min, cells.cell_x, cells.cell_y) == (x_min, y_min, cell_x, cell_y)
+    rng = np.random.default_rng(0)
+    x = rng.uniform(x_min - 5, -x_min + 5, 200)
+    y = rng.uniform(y_min - 5, -y_min + 5, 200).astype(np.float32)
+    fx, fy = cells.cell_of(x, y)
+    assert np.array_equal(fx, (x - x_min) / cell_x) and np.array_equal(fy, (y.astype(np.float64) - y_min) / cell_y)
+    mx, my = cells.to_metric(fx, fy)
+    assert np.array_equal(mx, x_min + fx * cell_x) and np.array_equal(my, y_min + fy * cell_y)
+    width, height = cells.width, cells.height
+    inside = (fx >= 0) & (fx < width) & (fy >= 0) & (fy < height)
+    assert np.array_equal(cells.inside(x, y), inside) and inside.any() and not inside.all()
+    assert cells.shape == (height, width) == cells_per_side(voxel_grid_size(pcr, voxel), 8)[::-1]
+    # the probe's override: the map's (H, W) wins over the voxel grid's cells
+    wide = BevCells.of(pcr, voxel, 8, shape=(height + 1, width - 1), dtype=np.float64)
+    assert (wide.height, wide.width) == (height + 1, width - 1) and wide.cell_x == cell_x
+
+
+def test_float32_cells_stay_float32():
+    cells = BevCells.of([-75.2, -75.2, -2, 75.2, 75.2, 4], [0.1, 0.1, 0.15], 8)
+    assert cells.point_cloud_range.dtype == np.float32 and cells.voxel_size.dtype == np.float32
+    assert cells.map_shape is None and cells.shape == (188, 188)
+    cell = np.float32(0.1) * np.float32(8)
+    assert cells.cell_size.dtype == np.float32 and cells.cell_size.tolist() == [cell, cell]
+    assert cells.cell_x == float(cell) != 0.8                       # float32's 0.8, not float64's
+    centre = cells.centres([1], [2])
+    low = np.float32(-75.2)
+    assert centre.dtype == np.float32
+    assert centre[0].tolist() == [low + np.float32(2.5) * cell, low + np.float32(1.5) * cell,
+                                  (np.float32(-2) + np.float32(4)) / np.float32(2)]
+    assert cells.target_scale("normalized").tolist() == [cell, cell, np.float32(4) - np.float32(-2)]
+
+
 def test_voxel_centres_and_voxel_targets_by_hand():
     centres = voxel_centres([[13, 32, 0]], VOXEL, RANGE)      # (z, y, x)
     np.testing.assert_allclose(centres, [[0.05, 0.05, -2.0 + 13.5 * 0.15]], rtol=1e-9)

@@ -10,11 +10,12 @@ import torch
 from conftest import REPO
 from easydict import EasyDict
 
+from pcdet_bevmae.geometry import BevCells
 from pcdet_bevmae.probe.metrics import average_precision, decode_peaks, evaluate
-from pcdet_bevmae.probe.targets import BevGrid, build_targets
+from pcdet_bevmae.probe.targets import build_targets
 
 # 8 x 8 cells of 0.8 m starting at (0, 0): cell (row iy, column ix) covers x in [0.8 ix, 0.8 ix + 0.8).
-GRID = BevGrid(x_min=0.0, y_min=0.0, cell_x=0.8, cell_y=0.8, width=8, height=8)
+GRID = BevCells.of([0.0, 0.0, -2.0, 6.4, 6.4, 4.0], [0.8, 0.8, 0.15], 1, dtype=np.float64)
 
 
 # ----------------------------------------------------------------------------- targets

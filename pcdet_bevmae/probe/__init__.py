@@ -6,7 +6,7 @@ BEV maps to predict one CenterPoint-style center heatmap per class (plus a sub-c
 on held-out frames are matched to the true box centers within 1 m and 2 m, giving a per-class average precision
 and their mean, `probe_map`. Pre-trained and random encoders go through the same frames, seeds and head.
 
-- `targets`: the BEV grid and the Gaussian heatmap / offset targets
+- `targets`: the Gaussian heatmap / offset targets on the BEV cells (geometry.BevCells)
 - `metrics`: peak decoding and center-distance AP
 - `features`: the frozen encoder, probe datasets, labels and the BEV feature cache
 - `head`: the probe head and its loss

@@ -12,11 +12,12 @@ import numpy as np
 import torch
 
 from ..defaults import ENCODER_STRIDES
+from ..geometry import BevCells
 from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_probe_encoder, open_frames, probe_data_config)
 from .head import ProbeHead, focal_loss, offset_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
-from .targets import BevGrid, build_targets
+from .targets import build_targets
 
 
 def log(message):
@@ -134,7 +135,7 @@ class ProbeSetup:
     def fit_grid(self, shape):
         """The grid (of `shape` (H, W) as the encoder's map has it, else geometry's) and the targets on it."""
         ds = self.train.dataset
-        self.grid = BevGrid.from_range(ds.point_cloud_range, ds.voxel_size, self.stride, shape=shape)
+        self.grid = BevCells.of(ds.point_cloud_range, ds.voxel_size, self.stride, shape=shape, dtype=np.float64)
         self.train_targets = frame_targets(self.train, self.grid, self.class_names, self.opts.min_radius,
                                            self.opts.min_points)
         self.val_targets = frame_targets(self.val, self.grid, self.class_names, self.opts.min_radius,

@@ -1,8 +1,9 @@
 """CenterPoint-style training targets on the encoder's BEV grid.
 
 The BEV map `spatial_features` [C, H, W] has rows along y and columns along x (the encoder's indices are z, y, x).
-Cell (row iy, column ix) covers x in [x_min + ix * cell_x, x_min + (ix + 1) * cell_x) and likewise for y, with
-cell = BEV stride (the encoder's: defaults.ENCODER_STRIDES) x voxel size, as geometry.py defines the cells.
+The grid is a `geometry.BevCells` in float64, sized as the encoder's map: cell (row iy, column ix) covers x in
+[x_min + ix * cell_x, x_min + (ix + 1) * cell_x) and likewise for y, with cell = BEV stride (the encoder's:
+defaults.ENCODER_STRIDES) x voxel size.
 
 Per class a heatmap is 1 at the cell holding a box center and falls off as a Gaussian around it:
 
@@ -18,41 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from ..geometry import cells_per_side, voxel_grid_size
-
-
-@dataclass(frozen=True)
-class BevGrid:
-    x_min: float
-    y_min: float
-    cell_x: float
-    cell_y: float
-    width: int   # columns (x)
-    height: int  # rows (y)
-
-    @classmethod
-    def from_range(cls, point_cloud_range, voxel_size, stride, shape=None):
-        """The grid of an encoder with BEV stride `stride`; `shape` (H, W) as the feature map has it, else
-        geometry's cells of the voxel grid."""
-        pcr = np.asarray(point_cloud_range, dtype=np.float64)
-        voxel = np.asarray(voxel_size, dtype=np.float64)
-        if shape is None:
-            width, height = cells_per_side(voxel_grid_size(point_cloud_range, voxel_size), stride)
-            shape = (height, width)
-        return cls(float(pcr[0]), float(pcr[1]), float(voxel[0] * stride), float(voxel[1] * stride),
-                   int(shape[1]), int(shape[0]))
-
-    def cell_of(self, x, y):
-        """Float cell coordinates (fx, fy) of metric positions."""
-        return (np.asarray(x, np.float64) - self.x_min) / self.cell_x, (np.asarray(y, np.float64) - self.y_min) / self.cell_y
-
-    def to_metric(self, fx, fy):
-        return self.x_min + np.asarray(fx, np.float64) * self.cell_x, self.y_min + np.asarray(fy, np.float64) * self.cell_y
-
-    def inside(self, x, y):
-        fx, fy = self.cell_of(x, y)
-        return (fx >= 0) & (fx < self.width) & (fy >= 0) & (fy < self.height)
 
 
 def gaussian_radius_cells(length, width, cell, min_radius=1):

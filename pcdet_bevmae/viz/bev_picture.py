@@ -7,6 +7,7 @@ voxels' columns instead of BEV cells.
 """
 import numpy as np
 
+from ..defaults import MASKING_STEPS
 from ..geometry import (BevCells, cells_per_side, from_target, point_voxel_indices, target_scale, voxel_centres,
                         voxel_keys, voxel_size_of)
 
@@ -113,9 +114,9 @@ def bev_layers(cfg, batch_dict, index=0):
     vsize = np.asarray(voxel_size_of(data), dtype=np.float64)
     steps = {s.NAME: s for s in data.DATA_PROCESSOR}
     if cfg.MODEL.NAME == "VoxelMAE":
-        units = _voxel_units(steps["voxel_mae_masking"], batch_dict, index, pcr, vsize)
+        units = _voxel_units(steps[MASKING_STEPS["VoxelMAE"]], batch_dict, index, pcr, vsize)
     else:
-        units = _bev_units(steps["bev_mae_masking"], batch_dict, index, pcr, vsize)
+        units = _bev_units(steps[MASKING_STEPS["BEVMAE"]], batch_dict, index, pcr, vsize)
     stride = units["stride"]
     points, _ = _rows_of_sample(batch_dict, "points", index)
     visible_coords, _ = _rows_of_sample(batch_dict, "voxel_coords", index)          # (z, y, x)
