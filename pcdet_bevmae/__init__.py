@@ -4,10 +4,6 @@ from .compat import spconv_wheels as _spconv_wheels
 
 _spconv_wheels.check_single_spconv(cuda_version=_spconv_wheels.torch_cuda_version())
 
-from .compat import spconv_cpu as _spconv_cpu  # noqa: E402
-
-_spconv_cpu.apply()
-
 from .compat import openpcdet as _openpcdet  # noqa: E402
 
 _openpcdet.register_if_available()  # into OpenPCDet's registries, when pcdet is importable

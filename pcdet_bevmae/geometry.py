@@ -107,12 +107,9 @@ class BevCells:
         return self.shape[1]
 
     @property
-    def x_min(self):
-        return float(self.point_cloud_range[0])
-
-    @property
-    def y_min(self):
-        return float(self.point_cloud_range[1])
+    def origin(self):
+        """(x, y) of the grid's corner, as Python floats."""
+        return float(self.point_cloud_range[0]), float(self.point_cloud_range[1])
 
     @property
     def cell_x(self):
@@ -124,13 +121,13 @@ class BevCells:
 
     def cell_of(self, x, y):
         """Float cell coordinates (fx, fy) of metric positions, in float64."""
-        return ((np.asarray(x, np.float64) - self.x_min) / self.cell_x,
-                (np.asarray(y, np.float64) - self.y_min) / self.cell_y)
+        x_min, y_min = self.origin
+        return (np.asarray(x, np.float64) - x_min) / self.cell_x, (np.asarray(y, np.float64) - y_min) / self.cell_y
 
     def to_metric(self, fx, fy):
         """Metric (x, y) of float cell coordinates, in float64: the inverse of `cell_of`."""
-        return (self.x_min + np.asarray(fx, np.float64) * self.cell_x,
-                self.y_min + np.asarray(fy, np.float64) * self.cell_y)
+        x_min, y_min = self.origin
+        return x_min + np.asarray(fx, np.float64) * self.cell_x, y_min + np.asarray(fy, np.float64) * self.cell_y
 
     def inside(self, x, y):
         fx, fy = self.cell_of(x, y)

@@ -27,7 +27,7 @@ def _positive_int(key, value, hint):
         raise ConfigError(f"{key} = {value!r}: a positive integer ({hint})")
 
 
-def validate_voxel_masking_step(config):
+def _validate_voxel_masking_step(config):
     _unknown(_VOXEL_PREFIX, config.keys(), VOXEL_MASKING_KEYS)
     for key, default in VOXEL_MASKING_DEFAULTS.items():
         config.setdefault(key, default)
@@ -36,7 +36,7 @@ def validate_voxel_masking_step(config):
         raise ConfigError(f"{_VOXEL_PREFIX}.COORD_TARGET = {config.COORD_TARGET!r}: use one of {list(COORD_TARGETS)}")
 
 
-def validate_masking_step(config):
+def _validate_masking_step(config):
     _unknown(_PREFIX, config.keys(), MASKING_KEYS)
     for key, default in MASKING_DEFAULTS.items():
         config.setdefault(key, default)
@@ -82,7 +82,7 @@ def _check_encoder(model_cfg):
     return encoder
 
 
-def check_loss(model_cfg):
+def _check_loss(model_cfg):
     """MODEL.LOSS checked, its defaults filled in (in place); returns it."""
     loss = model_cfg.setdefault("LOSS", {})
     _unknown("MODEL.LOSS", loss.keys(), set(LOSS_DEFAULTS))
@@ -93,7 +93,7 @@ def check_loss(model_cfg):
     return loss
 
 
-def check_vfe(vfe):
+def _check_vfe(vfe):
     """MODEL.VFE checked, PointTokenVFE's defaults filled in (in place); returns it."""
     _unknown("MODEL.VFE", vfe.keys(), VFE_KEYS)
     if vfe.NAME not in VFE_NAMES:
@@ -106,7 +106,7 @@ def check_vfe(vfe):
     return vfe
 
 
-def check_voxel_decoder(decoder):
+def _check_voxel_decoder(decoder):
     """MODEL.DECODER of VoxelMAE checked, its defaults filled in (in place); returns it."""
     # SPARSE belongs to the BEV decoder; configs inheriting the BEV-MAE model section carry it (auto or off).
     if decoder.get("SPARSE", False) is True:
@@ -123,7 +123,7 @@ def check_voxel_decoder(decoder):
     return decoder
 
 
-def check_bev_decoder(decoder, num_bev_features):
+def _check_bev_decoder(decoder, num_bev_features):
     """MODEL.DECODER of BEVMAE checked, its defaults filled in (in place); returns it."""
     _unknown("MODEL.DECODER", decoder.keys(), DECODER_KEYS)
     for key, default in DECODER_DEFAULTS.items():
@@ -250,21 +250,43 @@ def _check_bev_picture(cfg):
                           "in TensorBoard, a whole number >= 0 (200; 0 switches them off)")
 
 
-def validate_config(cfg):
-    """Cross-checks between the data and model sections of a BEV-MAE (or VoxelMAE baseline) pre-training config."""
-    data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
+def _listed_model(steps):
+    """The pre-training model whose masking step a DATA_PROCESSOR lists (BEVMAE when it lists none or both, so
+    the masking-step check names the fix)."""
+    names = {s.get("NAME") for s in steps}
+    listed = [model for model, step in MASKING_STEPS.items() if step in names]
+    return listed[0] if len(listed) == 1 else "BEVMAE"
+
+
+def validate_data_config(data_cfg, model_name=None):
+    """DATA_CONFIG of a pre-training config checked and its masking step's defaults filled in (in place): the
+    point features, and the masking step of `model_name` (None: the one DATA_PROCESSOR lists) after the
+    voxelization. Returns (masking step, voxelization step). The OpenPCDet bridge runs it when a dataset is
+    built from a BEV-MAE data config."""
     check_point_features(data_cfg)
+    steps = data_cfg.get("DATA_PROCESSOR", [])
+    model_name = model_name or _listed_model(steps)
+    masking, voxelize = _check_masking_steps(steps, model_name)
+    (_validate_voxel_masking_step if model_name == "VoxelMAE" else _validate_masking_step)(masking)
+    return masking, voxelize
+
+
+def validate_config(cfg):
+    """A BEV-MAE (or VoxelMAE baseline) pre-training config checked and completed with the defaults of
+    defaults.py, in place: the one validation, run when the config loads (`load_config`; the OpenPCDet bridge
+    when it builds the network). Modules read the completed config and check nothing again."""
+    model_cfg = cfg.MODEL
     _check_amp(cfg)
     _check_bev_picture(cfg)
     model_name = model_cfg.get("NAME", "BEVMAE")
     if model_name not in MASKING_STEPS:
         raise ConfigError(f"MODEL.NAME = {model_name!r}: pre-training builds {sorted(MASKING_STEPS)}")
-    steps = data_cfg.get("DATA_PROCESSOR", [])
-    masking, voxelize = _check_masking_steps(steps, model_name)
-    if model_name == "VoxelMAE":
-        return _validate_voxel_mae(cfg, masking)
-    validate_masking_step(masking)
+    masking, voxelize = validate_data_config(cfg.DATA_CONFIG, model_name)
+    return _validate_voxel_mae(cfg) if model_name == "VoxelMAE" else _validate_bev_mae(cfg, masking, voxelize)
 
+
+def _validate_bev_mae(cfg, masking, voxelize):
+    data_cfg, model_cfg = cfg.DATA_CONFIG, cfg.MODEL
     encoder = _check_encoder(model_cfg)
     if masking.BEV_STRIDE != ENCODER_STRIDES[encoder]:
         raise ConfigError(f"{_PREFIX}.BEV_STRIDE = {masking.BEV_STRIDE}: {encoder} has BEV stride "
@@ -278,33 +300,28 @@ def validate_config(cfg):
                               f"{masking.BEV_STRIDE} x {list(voxel_size[:2])} = {expected_cell}; set CELL_SIZE: "
                               f"{expected_cell} or remove it")
 
-    vfe = check_vfe(model_cfg.VFE)
-    num_features = len(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)
-    if "TOKEN_DIM" in vfe and vfe.TOKEN_DIM != num_features:
+    vfe = _check_vfe(model_cfg.VFE)
+    used = list(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)
+    if "TOKEN_DIM" in vfe and vfe.TOKEN_DIM != len(used):
         raise ConfigError(f"MODEL.VFE.TOKEN_DIM = {vfe.TOKEN_DIM}: the token replaces voxel features, so its width "
-                          f"must equal the {num_features} point features "
-                          f"{list(data_cfg.POINT_FEATURE_ENCODING.used_feature_list)}; set TOKEN_DIM: {num_features} "
-                          "or remove it")
-
-    num_bev_features = int(model_cfg.get("MAP_TO_BEV", {}).get("NUM_BEV_FEATURES",
-                                                                 MAP_TO_BEV_DEFAULTS["NUM_BEV_FEATURES"]))
-    check_bev_decoder(model_cfg.setdefault("DECODER", {}), num_bev_features)
-    loss = check_loss(model_cfg)
+                          f"must equal the {len(used)} point features {used}; set TOKEN_DIM: {len(used)} or remove it")
+    bev = {**MAP_TO_BEV_DEFAULTS, **model_cfg.get("MAP_TO_BEV", {})}
+    _check_bev_decoder(model_cfg.setdefault("DECODER", {}), int(bev["NUM_BEV_FEATURES"]))
+    loss = _check_loss(model_cfg)
     if loss.W_COORD == 0 and loss.W_DENSITY == 0:
         raise ConfigError("MODEL.LOSS: W_COORD and W_DENSITY are both 0; nothing would be learned")
     return cfg
 
 
-def _validate_voxel_mae(cfg, masking):
+def _validate_voxel_mae(cfg):
     model_cfg = cfg.MODEL
-    validate_voxel_masking_step(masking)
     _check_encoder(model_cfg)
-    vfe = check_vfe(model_cfg.VFE)
+    vfe = _check_vfe(model_cfg.VFE)
     if vfe.NAME == "PointTokenVFE" and vfe.POINT_TOKEN:
         raise ConfigError("MODEL.VFE: VoxelMAE removes masked voxels from the input, so a point token would never be "
                           "used; set VFE.NAME: MeanVFE (or POINT_TOKEN: False)")
-    check_voxel_decoder(model_cfg.setdefault("DECODER", {}))
-    loss = check_loss(model_cfg)
+    _check_voxel_decoder(model_cfg.setdefault("DECODER", {}))
+    loss = _check_loss(model_cfg)
     if loss.W_COORD <= 0:
         raise ConfigError(f"MODEL.LOSS.W_COORD = {loss.W_COORD}: VoxelMAE learns from the Chamfer term only; "
                           "set it > 0")

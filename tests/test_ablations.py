@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from easydict import EasyDict
 
 from conftest import REPO, TINY_RANGE, make_tiny_cfg
+from pcdet_bevmae.compat import spconv_cpu
 from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file, to_plain
 from pcdet_bevmae.datasets.dataset import collate_batch
 from pcdet_bevmae.models.decoders import BEVMAEDecoder
@@ -21,6 +22,8 @@ from test_losses import brute_chamfer
 from test_masking import (brute_voxel, expected_mask_count, points_in_voxels, random_cells,
                           random_voxels_in_cells)
 from test_models import ListDataset, batch_of, build_model, random_scans
+
+spconv_cpu.apply()  # some tests run the decoders' sparse convs alone, without an encoder's forward before them
 
 ABLATION_DIR = REPO / "cfgs" / "waymo" / "ablations"
 VOXEL = np.array([0.1, 0.1, 0.15])

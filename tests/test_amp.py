@@ -14,8 +14,8 @@ import spconv.pytorch as spconv
 import torch
 from easydict import EasyDict
 
-import pcdet_bevmae  # noqa: F401
 from conftest import make_tiny_cfg
+from pcdet_bevmae.compat import spconv_cpu
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
 from pcdet_bevmae.engine.optimization import build_optimizer
 from pcdet_bevmae.models.amp import amp_settings, cpu_has_fast_bf16, keep_input_layer_fp32, training_amp
@@ -24,6 +24,8 @@ from pcdet_bevmae.models.losses import density_loss, masked_chamfer
 from test_ablations import tiny_voxel_cfg
 from test_losses import brute_chamfer
 from test_models import ListDataset, batch_of, build_model, random_scans
+
+spconv_cpu.apply()  # the encoder's first layer also runs alone, outside the encoder's forward
 
 # |autocast loss - fp32 loss| / fp32 loss on one batch, same weights. Measured on these tiny scans (5 variants,
 # 2 seeds): at most 1.3e-3 for fp16 and 6.0e-4 for bf16; the bound is 1 %.

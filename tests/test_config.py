@@ -377,3 +377,30 @@ def test_gt_sampling_not_disabled_is_refused_when_the_dataset_is_built(tmp_path)
     cfg = gt_sampling_cfg(tmp_path, disabled=True)
     dataset = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
     assert [a.NAME for a in dataset.data_augmentor.queue] == ["random_world_flip"]
+
+
+def test_the_modules_read_the_config_and_change_nothing(processor_for):
+    """Validation fills the defaults once, when the config loads; building the network and the data processor
+    reads it. From a config that never went through validation they read the defaults of defaults.py and still
+    write nothing into it."""
+    from conftest import DetectorDataset
+    from pcdet_bevmae.config import to_plain
+    from pcdet_bevmae.models import build_network
+
+    cfg = validate_config(make_tiny_cfg())
+    before = to_plain(cfg)
+    model = build_network(cfg.MODEL, num_class=1, dataset=DetectorDataset(cfg))
+    processor_for(cfg)
+    assert to_plain(cfg) == before
+
+    raw = make_tiny_cfg()
+    step = next(s for s in raw.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    del step["COORD_TARGET"], raw.MODEL.DECODER["SPARSE"], raw.MODEL["LOSS"]
+    before = to_plain(raw)
+    bare = build_network(raw.MODEL, num_class=1, dataset=DetectorDataset(raw))
+    masking = next(f for f in processor_for(raw).data_processor_queue
+                   if getattr(getattr(f, "func", None), "__name__", "") == "bev_mae_masking")
+    assert to_plain(raw) == before
+    assert masking.keywords["config"]["COORD_TARGET"] == "isotropic"
+    assert bare.bevmae_decoder.sparse == "auto" and (bare.w_coord, bare.w_density) == (1.0, 0.0)
+    assert (model.w_coord, model.w_density) == (cfg.MODEL.LOSS.W_COORD, cfg.MODEL.LOSS.W_DENSITY)

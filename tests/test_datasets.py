@@ -5,11 +5,23 @@ import numpy as np
 import pytest
 from easydict import EasyDict
 
+from pcdet_bevmae import datasets
+from pcdet_bevmae.config import ConfigError
 from pcdet_bevmae.datasets import build_dataset
 from pcdet_bevmae.datasets.dataset import collate_batch
+from pcdet_bevmae.datasets.registry import READERS
 
 SYMMETRIC_RANGE = [-3.2, -3.2, -2.0, 3.2, 3.2, 4.0]
 TAG = "waymo_processed_data_v0_5_0"
+
+
+def test_dataset_names_are_the_readers_and_combined_dataset(tiny_cfg):
+    assert sorted(READERS) == ["FolderDataset", "NuScenesDataset", "WaymoDataset"]
+    assert datasets.__all__ == {**READERS, "CombinedDataset": datasets.CombinedDataset}
+    cfg = tiny_cfg()
+    cfg.DATA_CONFIG.DATASET = "KittiDataset"
+    with pytest.raises(ConfigError, match="CombinedDataset"):  # the message lists every name a config can give
+        build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES)
 
 
 # ---------------------------------------------------------------------------------------------- Waymo

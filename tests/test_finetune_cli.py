@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_bevmae.compat import finetune, openpcdet
+from pcdet_bevmae.compat import openpcdet, openpcdet_train
 
 REPO = Path(__file__).resolve().parents[1]
 FINETUNE = REPO / "tools" / "finetune.py"
@@ -37,7 +37,7 @@ def test_a_detector_config_without_openpcdet_says_how_to_install(tmp_path):
     assert "python tools/finetune.py --cfg_file" in message
     # in-process, the same SystemExit (tools/train.py hands a detector config over through it too)
     with pytest.raises(SystemExit, match="is a detector config. Fine-tuning needs OpenPCDet"):
-        finetune.main(["--cfg_file", str(cfg_file)])
+        openpcdet_train.main(["--cfg_file", str(cfg_file)])
 
 
 def test_a_pretraining_config_is_sent_to_tools_train_py():
@@ -51,10 +51,10 @@ def test_a_pretraining_config_is_sent_to_tools_train_py():
 def test_config_errors_name_the_file(tmp_path):
     missing = tmp_path / "nowhere.yaml"
     with pytest.raises(SystemExit, match=f"config error in {missing}: "):
-        finetune.main(["--cfg_file", str(missing)])
+        openpcdet_train.main(["--cfg_file", str(missing)])
     empty = tmp_path / "empty.yaml"
     empty.write_text("CLASS_NAMES: [Vehicle]\n")
     with pytest.raises(SystemExit, match=f"{empty}: no MODEL.NAME; give an OpenPCDet detector config"):
-        finetune.main(["--cfg_file", str(empty)])
+        openpcdet_train.main(["--cfg_file", str(empty)])
     with pytest.raises(SystemExit):  # argparse: --cfg_file is required
-        finetune.main([])
+        openpcdet_train.main([])

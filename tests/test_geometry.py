@@ -72,7 +72,7 @@ def old_probe_grid(point_cloud_range, voxel_size, stride):
 def test_float64_cells_compute_as_the_probe_grid_did(pcr, voxel):
     x_min, y_min, cell_x, cell_y = old_probe_grid(pcr, voxel, 8)
     cells = BevCells.of(pcr, voxel, 8, dtype=np.float64)
-    assert (cells.x_min, cells.y_min, cells.cell_x, cells.cell_y) == (x_min, y_min, cell_x, cell_y)
+    assert (*cells.origin, cells.cell_x, cells.cell_y) == (x_min, y_min, cell_x, cell_y)
     rng = np.random.default_rng(0)
     x = rng.uniform(x_min - 5, -x_min + 5, 200)
     y = rng.uniform(y_min - 5, -y_min + 5, 200).astype(np.float32)

@@ -23,7 +23,7 @@ import yaml
 
 pytest.importorskip("pcdet")
 
-from pcdet_bevmae.compat import finetune, openpcdet  # noqa: E402
+from pcdet_bevmae.compat import openpcdet, openpcdet_train  # noqa: E402
 
 if not openpcdet.available():
     pytest.skip(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}", allow_module_level=True)
@@ -40,7 +40,7 @@ from pcdet.models.backbones_3d import vfe  # noqa: E402
 from pcdet.models.detectors.detector3d_template import Detector3DTemplate  # noqa: E402
 
 from pcdet_bevmae.compat.openpcdet import check_transfer  # noqa: E402
-from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
+from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo import write_folder, write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS, bev_mae_masking  # noqa: E402
@@ -48,8 +48,8 @@ from pcdet_bevmae.transfer import PretrainedLoadError, load_pretrained  # noqa: 
 
 REPO = Path(__file__).resolve().parents[1]
 try:
-    OPC_TOOLS = finetune.openpcdet_tools_dir()
-except finetune.FineTuneError as err:  # pcdet installed without its source tree
+    OPC_TOOLS = openpcdet_train.openpcdet_tools_dir()
+except openpcdet_train.HandOffError as err:  # pcdet installed without its source tree
     pytest.skip(str(err), allow_module_level=True)
 sys.path.insert(0, str(OPC_TOOLS))  # OpenPCDet's train_utils live in tools/
 from train_utils.optimization import build_optimizer, build_scheduler  # noqa: E402
@@ -177,6 +177,23 @@ def test_stock_configs_take_openpcdet_paths(tmp_path):
     ours = DatasetTemplate.collate_batch(copy.deepcopy(batch))
     assert stock.keys() == ours.keys()
     assert all(np.array_equal(stock[k], ours[k]) for k in stock if k != "batch_size")
+
+
+def test_a_bevmae_data_config_is_validated_when_openpcdet_builds_its_dataset(tmp_path):
+    """OpenPCDet's own loader path: the bridge runs the schema's data validation when the dataset is built, with
+    the error naming the key, and fills the defaults into the dataset's config only."""
+    cfg = opc_cfg("cfgs/waymo/bevmae_pretrain.yaml", REPO)
+    data = copy.deepcopy(cfg.DATA_CONFIG)
+    step = next(s for s in data.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    del step["COORD_TARGET"]
+    template = DatasetTemplate(dataset_cfg=data, class_names=cfg.CLASS_NAMES, training=True, root_path=tmp_path,
+                               logger=logging.getLogger("x"))
+    built = next(s for s in template.dataset_cfg.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    assert built.COORD_TARGET == "isotropic" and "COORD_TARGET" not in step
+    step.MASK_RATIO = 1.5
+    with pytest.raises(ConfigError, match=r"MASK_RATIO = 1.5"):
+        DatasetTemplate(dataset_cfg=data, class_names=cfg.CLASS_NAMES, training=True, root_path=tmp_path,
+                        logger=logging.getLogger("x"))
 
 
 # --------------------------------------------------------------------------------------------- pre-training
@@ -398,8 +415,8 @@ def test_hand_off_loads_pretrained_model_from_config(fake_train, target_ckpts, t
     cfg = cfg_from_yaml_file(path)
     stock_loader = Detector3DTemplate.load_params_from_file
     out = []
-    assert finetune.hand_off(cfg, path, argv=["--cfg_file", str(path), "--epochs", "1", "--output_dir", "x"],
-                             tools_dir=OPC_TOOLS, script=script, out=out.append) == 0
+    assert openpcdet_train.hand_off(cfg, path, argv=["--cfg_file", str(path), "--epochs", "1", "--output_dir", "x"],
+                                    tools_dir=OPC_TOOLS, script=script, out=out.append) == 0
     assert holder.ARGV == ["--cfg_file", str(path.resolve()), "--epochs", "1", "--pretrained_model", str(ckpt)]
     print("\n".join(out + holder.LINES[:4] + holder.LINES[-1:]))
     assert "backbone_3d: 142/142" in holder.LINES and holder.LINES[-1] == "==> Done (loaded 143/279)"
@@ -414,15 +431,15 @@ def test_hand_off_strict_failure_and_opt_out(fake_train, target_ckpts, tmp_path)
     path = detector_cfg_file(tmp_path, target)
     cfg = cfg_from_yaml_file(path)
     with pytest.raises(PretrainedLoadError, match="16 weights not updated") as err:
-        finetune.hand_off(cfg, path, argv=["--cfg_file", str(path), "--pretrained_model", str(ckpt)],
-                          tools_dir=OPC_TOOLS, script=script, out=lambda _: None)
+        openpcdet_train.hand_off(cfg, path, argv=["--cfg_file", str(path), "--pretrained_model", str(ckpt)],
+                                 tools_dir=OPC_TOOLS, script=script, out=lambda _: None)
     assert "backbone_3d.conv1.0.conv1.bias: expected shape (16,), found absent" in str(err.value)
     path = detector_cfg_file(tmp_path, target, PRETRAINED_STRICT=False)
     cfg = cfg_from_yaml_file(path)
-    finetune.hand_off(cfg, path, argv=["--cfg_file", str(path), "--pretrained_model", str(ckpt)],
-                      tools_dir=OPC_TOOLS, script=script, out=lambda _: None)
+    openpcdet_train.hand_off(cfg, path, argv=["--cfg_file", str(path), "--pretrained_model", str(ckpt)],
+                             tools_dir=OPC_TOOLS, script=script, out=lambda _: None)
     assert "backbone_3d: 126/142" in holder.LINES and "==> Done (loaded 127/558)" in holder.LINES
-    assert "16 encoder weights keep their initial values" in holder.LINES[-1]
+    assert holder.LINES[-1] == "16 weights of backbone_3d keep their initial values"  # MeanVFE has none
 
 
 @pytest.mark.parametrize("tool", ["finetune.py", "train.py"])
@@ -434,13 +451,13 @@ def test_tools_finetune_py_hands_off_as_tools_train_py_does(tool, fake_train, ta
     ckpt, _ = target_ckpts["cfgs/waymo/bevmae_pretrain.yaml"]
     path = detector_cfg_file(tmp_path, "cfgs/waymo_models/centerpoint.yaml")
     ran = []
-    real_run = finetune.run_openpcdet_script
+    real_run = openpcdet_train.run_openpcdet_script
 
     def run_script(tools_dir, argv, script_name="train.py"):
         ran.append((Path(tools_dir), script_name))
         real_run(tools_dir, argv, script)
 
-    monkeypatch.setattr(finetune, "run_openpcdet_script", run_script)
+    monkeypatch.setattr(openpcdet_train, "run_openpcdet_script", run_script)
     monkeypatch.setattr(sys, "argv", [str(REPO / "tools" / tool), "--cfg_file", str(path), "--pretrained_model",
                                       str(ckpt), "--epochs", "1", "--seed", "3"])
     with pytest.raises(SystemExit) as stop:

@@ -7,7 +7,9 @@ import pytest
 import spconv.pytorch as spconv
 import torch
 
-import pcdet_bevmae  # noqa: F401  (applies the patch)
+from pcdet_bevmae.compat import spconv_cpu
+
+spconv_cpu.apply()  # these tests run spconv's own modules, not the package's encoders
 
 SHAPE = [41, 128, 128]
 

@@ -7,9 +7,11 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from easydict import EasyDict
 
-import pcdet_bevmae  # noqa: F401
+from pcdet_bevmae.compat import spconv_cpu
 from pcdet_bevmae.models.sync_bn import CPUSyncBatchNorm, convert_sync_batchnorm
 from pcdet_bevmae.models.encoders import VoxelBackBone8x
+
+spconv_cpu.apply()  # the encoder's layers run one by one, not through its forward (also in the spawned ranks)
 
 GRID = np.array([64, 64, 40])
 

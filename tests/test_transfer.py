@@ -15,7 +15,7 @@ import yaml
 from easydict import EasyDict
 from torch import nn
 
-from pcdet_bevmae.compat import finetune, openpcdet
+from pcdet_bevmae.compat import openpcdet, openpcdet_train
 from pcdet_bevmae.config import cfg_from_yaml_file
 from pcdet_bevmae.engine.checkpoint import checkpoint_state, load_model_state, save_checkpoint
 from pcdet_bevmae.models import BACKBONES_3D, BEVMAE, build_network
@@ -521,20 +521,20 @@ def test_hand_off_arguments(det_tree, ckpts, tmp_path, monkeypatch):
     rel_ckpt = os.path.relpath(ckpts["res"], tmp_path)
     argv = ["--cfg_file", str(det_tree["centerpoint"]), "--pretrained_model", rel_ckpt, "--output_dir", "x",
             "--seed", "3", "--no_progress", "--local-rank=1", "--epochs", "2", "--set", "OPTIMIZATION.LR", "0.1"]
-    out, pretrained, notes = finetune.openpcdet_argv(argv, cfg, det_tree["centerpoint"], tools)
+    out, pretrained, notes = openpcdet_train.openpcdet_argv(argv, cfg, det_tree["centerpoint"], tools)
     assert out == ["--cfg_file", "cfgs/waymo_models/centerpoint.yaml", "--pretrained_model", str(ckpts["res"]),
                    "--local_rank", "1", "--epochs", "2", "--set", "OPTIMIZATION.LR", "0.1"]
     assert pretrained == str(ckpts["res"]) and len(notes) == 3
     # MODEL.PRETRAINED_MODEL in the detector config becomes --pretrained_model.
     cfg.MODEL.PRETRAINED_MODEL = rel_ckpt
-    out, pretrained, _ = finetune.openpcdet_argv(["--cfg_file", str(det_tree["centerpoint"])], cfg,
-                                                 det_tree["centerpoint"], tools)
+    out, pretrained, _ = openpcdet_train.openpcdet_argv(["--cfg_file", str(det_tree["centerpoint"])], cfg,
+                                                        det_tree["centerpoint"], tools)
     assert out[-2:] == ["--pretrained_model", str(ckpts["res"])] and pretrained == str(ckpts["res"])
     cfg.MODEL.PRETRAINED_MODEL = "nowhere.pth"
-    with pytest.raises(finetune.FineTuneError, match="nowhere.pth: no such file"):
-        finetune.openpcdet_argv([], cfg, det_tree["centerpoint"], tools)
-    with pytest.raises(finetune.FineTuneError, match="PRETRAINED_STRICT"):
-        finetune.pretrained_strict(EasyDict(PRETRAINED_STRICT="no"))
+    with pytest.raises(openpcdet_train.HandOffError, match="nowhere.pth: no such file"):
+        openpcdet_train.openpcdet_argv([], cfg, det_tree["centerpoint"], tools)
+    with pytest.raises(openpcdet_train.HandOffError, match="PRETRAINED_STRICT"):
+        openpcdet_train.pretrained_strict(EasyDict(PRETRAINED_STRICT="no"))
 
 
 # --------------------------------------------------------------------------------------------- 4 -> 5 features

@@ -10,7 +10,7 @@ cannot read the checkpoint OpenPCDet's training wrote). The detector is stock: n
 import sys
 from pathlib import Path
 
-from .finetune import FineTuneError, _opc_cfg_path, openpcdet_tools_dir, run_openpcdet_script
+from .openpcdet_train import HandOffError, _opc_cfg_path, openpcdet_tools_dir, run_openpcdet_script
 
 _PATHS = ("--cfg_file", "--ckpt", "--ckpt_dir")
 
@@ -50,7 +50,7 @@ def main(argv=None):
         raise SystemExit(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}")
     try:
         tools_dir = openpcdet_tools_dir()
-    except FineTuneError as err:
+    except HandOffError as err:
         raise SystemExit(str(err))
     with numpy_scalars_allowed():
         run_openpcdet_script(tools_dir, openpcdet_test_argv(argv, tools_dir), "test.py")

@@ -37,7 +37,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..defaults import MASKING_STEPS
 from ..processor.sample_rng import RNG_KEY
+from ..schema import validate_data_config
 from . import sample_identity
 
 _LOG = logging.getLogger(__name__)
@@ -166,14 +168,11 @@ def _detector_class():
 # Datasets: label-free pre-training and collate, for BEV-MAE data configs only
 
 
-MASKING_STEPS = ("bev_mae_masking", "voxel_mae_masking")
-
-
 def is_bevmae_data_config(dataset_cfg):
     """A BEV-MAE data config lists a masking step (bev_mae_masking, or voxel_mae_masking of the VoxelMAE
     baseline) in its DATA_PROCESSOR."""
     steps = dataset_cfg.get("DATA_PROCESSOR", None) if isinstance(dataset_cfg, dict) else None
-    return any(isinstance(step, dict) and step.get("NAME") in MASKING_STEPS for step in steps or [])
+    return any(isinstance(step, dict) and step.get("NAME") in MASKING_STEPS.values() for step in steps or [])
 
 
 def label_free_data_config(dataset_cfg, logger=None):
@@ -208,6 +207,7 @@ def _dataset_init(self, dataset_cfg=None, class_names=None, training=True, root_
     label_free = dataset_cfg is not None and is_bevmae_data_config(dataset_cfg)
     if label_free:
         dataset_cfg = label_free_data_config(dataset_cfg, logger)
+        validate_data_config(dataset_cfg)
     _ORIGINALS["__init__"](self, dataset_cfg=dataset_cfg, class_names=class_names, training=training,
                            root_path=root_path, logger=logger)
     if label_free:

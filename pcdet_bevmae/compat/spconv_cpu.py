@@ -1,6 +1,11 @@
 """Make spconv 2.x correct and trainable on CPU tensors.
 
-Four problems of spconv's CPU build, each patched here, once, on import of the package:
+Four problems of spconv's CPU build, each patched here, once per process, when first needed: by the first CPU
+forward of this package's models (`apply_for` at the start of their forward), and by the entry points that run
+OpenPCDet's own modules (`apply`). Not on import: the patches replace spconv's functions and make one kernel
+change torch's process-wide thread count, and a process that imports the package only to register it into
+OpenPCDet, read a config or a checkpoint, or run spconv on CUDA keeps spconv and torch as they were
+(tests/test_import_side_effects.py).
 
 1. Backward ops ask torch for the current CUDA stream, which raises when no driver is present. The CPU kernels
    ignore the stream handle, so without CUDA they are handed 0.
@@ -129,6 +134,16 @@ def _patch_eval_bias(conv_module):
         return original(self, training, input, weight, bias, *args, **kwargs)
 
     base._conv_forward = conv_forward
+
+
+def applied():
+    return _applied
+
+
+def apply_for(tensor):
+    """`apply()` when `tensor` is on the CPU; once applied, a flag check only."""
+    if not _applied and not tensor.is_cuda:
+        apply()
 
 
 def apply():

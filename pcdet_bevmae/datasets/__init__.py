@@ -1,5 +1,5 @@
-"""Dataset registry (`__all__`, a plain dict as in OpenPCDet: registry.READERS plus CombinedDataset) and the
-pre-training DataLoader."""
+"""The datasets a config's DATASET names (`__all__`, a plain dict as in OpenPCDet: the readers of registry.READERS
+beside CombinedDataset, which combines them) and the pre-training DataLoader."""
 from functools import partial
 
 import numpy as np
@@ -14,8 +14,7 @@ from .nuscenes import NuScenesDataset
 from .registry import READERS, resolve_data_path
 from .waymo import WaymoDataset
 
-__all__ = READERS
-__all__["CombinedDataset"] = CombinedDataset
+__all__ = {**READERS, "CombinedDataset": CombinedDataset}
 
 
 class EpochDistributedSampler(DistributedSampler):

@@ -74,9 +74,8 @@ class CombinedDataset(PretrainDataset):
             if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight < 0:
                 raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].WEIGHT = {weight!r}: a non-negative number")
             shift = cfg.get("SHIFT_COOR")
-            if cfg.DATASET not in READERS or cfg.DATASET == "CombinedDataset":
-                known = sorted(k for k in READERS if k != "CombinedDataset")
-                raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].DATASET = {cfg.DATASET!r}: use one of {known}")
+            if cfg.DATASET not in READERS:
+                raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].DATASET = {cfg.DATASET!r}: use one of {sorted(READERS)}")
             for key in SOURCE_ONLY_KEYS:
                 cfg.pop(key, None)
             source = READERS[cfg.DATASET](dataset_cfg=cfg, class_names=class_names, training=training,

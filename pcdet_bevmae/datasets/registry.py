@@ -5,7 +5,8 @@ from .folder import FolderDataset
 from .nuscenes import NuScenesDataset
 from .waymo import WaymoDataset
 
-# name -> reader class; the package's `datasets.__all__` is this dict, with CombinedDataset added to it.
+# name -> reader class: the per-format datasets, each a CombinedDataset source can name. The package's
+# `datasets.__all__` is a copy with CombinedDataset beside them.
 READERS = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset, "NuScenesDataset": NuScenesDataset}
 
 

@@ -102,7 +102,7 @@ def load_training_config(parser, argv):
     try:
         cfg = load_config(args.cfg_file, args.set_cfgs, validate=False)
         if cfg.MODEL.NAME not in MASKING_STEPS:
-            from ..compat.finetune import hand_detector_config_to_openpcdet
+            from ..compat.openpcdet_train import hand_detector_config_to_openpcdet
             hand_detector_config_to_openpcdet(cfg, args.cfg_file, argv)
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")

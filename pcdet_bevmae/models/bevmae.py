@@ -3,7 +3,8 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from ..schema import check_loss
+from ..compat import spconv_cpu
+from ..defaults import LOSS_DEFAULTS
 from .losses import density_loss, masked_chamfer
 
 
@@ -26,8 +27,8 @@ class BEVMAE(nn.Module):
         self.dataset = dataset
         self.class_names = getattr(dataset, "class_names", None)
         self.register_buffer("global_step", torch.LongTensor(1).zero_())
-        loss_cfg = check_loss(model_cfg)
-        self.w_coord, self.w_density = float(loss_cfg.W_COORD), float(loss_cfg.W_DENSITY)
+        loss_cfg = {**LOSS_DEFAULTS, **model_cfg.get("LOSS", {})}
+        self.w_coord, self.w_density = float(loss_cfg["W_COORD"]), float(loss_cfg["W_DENSITY"])
         self.module_list = self.build_networks()
 
     def update_global_step(self):
@@ -81,6 +82,7 @@ class BEVMAE(nn.Module):
                            predict_coords=self.w_coord > 0, predict_density=self.w_density > 0)
 
     def forward(self, batch_dict):
+        spconv_cpu.apply_for(batch_dict["voxels"])  # OpenPCDet's encoder classes, through the bridge
         # A decoder that reads the encoder's sparse output itself (DECODER.SPARSE) needs no dense BEV map.
         skip_bev = self.bevmae_decoder.reads_encoded_tensor(batch_dict["voxels"].device)
         for module in self.module_list:

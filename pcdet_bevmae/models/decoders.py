@@ -23,9 +23,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .sync_bn import synchronizes
-from ..schema import check_bev_decoder
+from ..compat import spconv_cpu
+from ..defaults import DECODER_DEFAULTS, DECODER_TYPES, TRANSFORMER_DEFAULTS
 from .support_batchnorm import SupportBatchNorm
+from .sync_bn import synchronizes
 
 
 class ResBlock(nn.Module):
@@ -213,9 +214,10 @@ class BEVMAEDecoder(nn.Module):
 
     def __init__(self, model_cfg, input_channels, predict_coords=True, predict_density=True, **kwargs):
         super().__init__()
-        self.model_cfg = check_bev_decoder(model_cfg, input_channels)
-        self.num_pred_points, self.decoder_type = model_cfg.NUM_PRED_POINTS, model_cfg.TYPE
-        self.sparse = model_cfg.SPARSE
+        self.model_cfg = model_cfg
+        settings = {**DECODER_DEFAULTS, **TRANSFORMER_DEFAULTS, **model_cfg}
+        self.num_pred_points, self.decoder_type = int(settings["NUM_PRED_POINTS"]), settings["TYPE"]
+        self.sparse = settings["SPARSE"]
         if self.decoder_type == "conv3x3":
             self.blocks = nn.Sequential(
                 nn.Conv2d(input_channels, input_channels, 3, padding=1, bias=False),
@@ -226,9 +228,11 @@ class BEVMAEDecoder(nn.Module):
         elif self.decoder_type == "resblock":
             self.blocks = ResBlock(input_channels)
         elif self.decoder_type == "transformer":
-            self.blocks = WindowTransformerBlock(input_channels, window_size=int(model_cfg.WINDOW_SIZE),
-                                                 num_heads=int(model_cfg.NUM_HEADS),
-                                                 mlp_ratio=float(model_cfg.MLP_RATIO))
+            self.blocks = WindowTransformerBlock(input_channels, window_size=int(settings["WINDOW_SIZE"]),
+                                                 num_heads=int(settings["NUM_HEADS"]),
+                                                 mlp_ratio=float(settings["MLP_RATIO"]))
+        else:
+            raise ValueError(f"BEVMAEDecoder: TYPE {self.decoder_type!r} is none of {DECODER_TYPES}")
         if not (predict_coords or predict_density):
             raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
@@ -244,6 +248,7 @@ class BEVMAEDecoder(nn.Module):
     def _cell_features(self, batch_dict, cells):
         """Decoded features [M, C] at `cells` (b, y, x)."""
         if self.reads_encoded_tensor(cells.device):
+            spconv_cpu.apply_for(cells)
             occupied, x_occ, shape = occupied_rows(batch_dict)
             return support_conv3x3(self.blocks, self.support_conv, x_occ, occupied, shape, cells)
         bev = batch_dict["spatial_features"]

@@ -9,6 +9,8 @@ from functools import partial
 import spconv.pytorch as spconv
 import torch.nn as nn
 
+from ..compat import spconv_cpu
+
 
 # OpenPCDet's encoder BatchNorm; the VoxelMAE decoder's layers use the same.
 BN_EPS, BN_MOMENTUM = 1e-3, 0.01
@@ -75,6 +77,7 @@ class _Encoder8x(nn.Module):
         self.backbone_channels = dict(zip(("x_conv1", "x_conv2", "x_conv3", "x_conv4"), self.stage_channels))
 
     def forward(self, batch_dict):
+        spconv_cpu.apply_for(batch_dict["voxel_features"])
         input_sp_tensor = spconv.SparseConvTensor(
             features=batch_dict["voxel_features"],
             indices=batch_dict["voxel_coords"].int(),

@@ -35,7 +35,8 @@ import spconv.pytorch as spconv
 import torch
 import torch.nn as nn
 
-from ..schema import check_voxel_decoder
+from ..compat import spconv_cpu
+from ..defaults import VOXEL_DECODER_DEFAULTS
 from .bevmae import BEVMAE
 from .encoders import BN_EPS, BN_MOMENTUM
 from .losses import masked_chamfer
@@ -89,7 +90,7 @@ class VoxelMAEDecoder(nn.Module):
     def __init__(self, model_cfg, backbone_channels, num_encoded_features, **kwargs):
         super().__init__()
         self.model_cfg = model_cfg
-        self.num_pred_points = int(check_voxel_decoder(model_cfg).NUM_PRED_POINTS)
+        self.num_pred_points = int(model_cfg.get("NUM_PRED_POINTS", VOXEL_DECODER_DEFAULTS["NUM_PRED_POINTS"]))
         c1, c2, c3, c4 = (backbone_channels[k] for k in ("x_conv1", "x_conv2", "x_conv3", "x_conv4"))
         self.up_out = _UpBlock(num_encoded_features, c4, (3, 1, 1), "spconv_down2", "voxelmae_subm4")
         self.up4 = _UpBlock(c4, c3, 3, "spconv4", "voxelmae_subm3")
@@ -176,6 +177,7 @@ class VoxelMAE(BEVMAE):
                            num_encoded_features=info["num_point_features"])
 
     def forward(self, batch_dict):
+        spconv_cpu.apply_for(batch_dict["voxels"])
         for module in self.module_list:
             batch_dict = module(batch_dict)
         if self.training:

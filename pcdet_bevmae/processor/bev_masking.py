@@ -22,7 +22,6 @@ import numpy as np
 
 from ..defaults import MASKING_DEFAULTS
 from ..geometry import BevCells
-from ..schema import validate_masking_step
 from .sample_rng import STREAM_MASK, sample_rng
 
 MASK_OUTPUT_KEYS = ("voxel_masked", "bev_mask_cells", "bev_mask_points", "bev_mask_point_cell", "bev_mask_density")
@@ -125,18 +124,17 @@ def require_voxels(data_dict, step_name):
 def bev_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it never changes grid geometry."""
     if data_dict is None:
-        validate_masking_step(config)
-        return partial(bev_mae_masking, processor, config=config)
+        return partial(bev_mae_masking, processor, config={**MASKING_DEFAULTS, **config})
 
     require_voxels(data_dict, "bev_mae_masking")
     data_dict.update(draw_bev_mask(
         data_dict["voxel_coords"], data_dict["voxel_num_points"], data_dict["points"],
         rng=sample_rng(data_dict, STREAM_MASK),
-        ratio=float(config.MASK_RATIO),
-        stride=int(config.BEV_STRIDE),
+        ratio=float(config["MASK_RATIO"]),
+        stride=int(config["BEV_STRIDE"]),
         voxel_size=processor.voxel_size,
         point_cloud_range=processor.point_cloud_range,
-        coord_target=config.COORD_TARGET,
-        density_target=config.DENSITY_TARGET,
+        coord_target=config["COORD_TARGET"],
+        density_target=config["DENSITY_TARGET"],
     ))
     return data_dict

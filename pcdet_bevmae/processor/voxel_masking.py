@@ -21,7 +21,6 @@ import numpy as np
 
 from ..defaults import VOXEL_MASKING_DEFAULTS
 from ..geometry import point_voxel_indices, target_scale, voxel_centres, voxel_keys
-from ..schema import validate_voxel_masking_step
 from .bev_masking import num_cells_to_mask, require_voxels
 from .sample_rng import STREAM_MASK, sample_rng
 
@@ -65,17 +64,16 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
 def voxel_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it removes the masked voxels."""
     if data_dict is None:
-        validate_voxel_masking_step(config)
-        return partial(voxel_mae_masking, processor, config=config)
+        return partial(voxel_mae_masking, processor, config={**VOXEL_MASKING_DEFAULTS, **config})
 
     require_voxels(data_dict, "voxel_mae_masking")
     out = draw_voxel_mask(
         data_dict["voxel_coords"], data_dict["points"],
         rng=sample_rng(data_dict, STREAM_MASK),
-        ratio=float(config.MASK_RATIO),
+        ratio=float(config["MASK_RATIO"]),
         voxel_size=processor.voxel_size,
         point_cloud_range=processor.point_cloud_range,
-        coord_target=config.COORD_TARGET,
+        coord_target=config["COORD_TARGET"],
     )
     keep = out.pop("keep")
     for key in ("voxels", "voxel_coords", "voxel_num_points"):

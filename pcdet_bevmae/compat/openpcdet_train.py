@@ -1,8 +1,8 @@
-"""Fine-tuning: a detector config given to tools/finetune.py (or to tools/train.py) goes to OpenPCDet's own
-tools/train.py.
+"""Training a detector config with OpenPCDet's own tools/train.py: a detector config given to tools/finetune.py
+(or to tools/train.py) goes there.
 
 The plugin is registered first, and the pre-trained weights (`--pretrained_model` or `MODEL.PRETRAINED_MODEL` in
-the detector config) load through `transfer.load_encoder_weights`: a `loaded/total` report per module, and a
+the detector config) load through `transfer.load_pretrained`: a `loaded/total` report per module, and a
 loud failure when an encoder weight would keep its initial value, unless `MODEL.PRETRAINED_STRICT: False`.
 
 OpenPCDet's train.py runs as OpenPCDet runs it: from its tools/ folder (found next to the `pcdet` package, or
@@ -19,7 +19,8 @@ import sys
 from pathlib import Path
 
 from ..config import ConfigError
-from ..defaults import FINETUNE_DEFAULTS, MASKING_STEPS
+from . import spconv_cpu
+from ..defaults import DETECTOR_DEFAULTS, MASKING_STEPS
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
@@ -31,7 +32,7 @@ _DROPPED = {"--output_dir": "OpenPCDet writes to OpenPCDet/output/<group>/<cfg>/
 _PATH_FLAGS = ("--ckpt", "--pretrained_model")
 
 
-class FineTuneError(RuntimeError):
+class HandOffError(RuntimeError):
     pass
 
 
@@ -49,7 +50,7 @@ def openpcdet_tools_dir():
         if (candidate / "train.py").is_file():
             return candidate.resolve()
     looked = ", ".join(map(str, candidates)) or "nowhere: pcdet does not import and OPENPCDET_ROOT is not set"
-    raise FineTuneError(
+    raise HandOffError(
         f"OpenPCDet's tools/train.py not found (looked in {looked}): fine-tuning runs "
         "OpenPCDet's own training script; install OpenPCDet from its source tree (`python setup.py develop`) or "
         "set OPENPCDET_ROOT to the checkout")
@@ -91,14 +92,14 @@ def _resolve_file(value, what, tools_dir):
     for candidate in ([path] if path.is_absolute() else [Path.cwd() / path, tools_dir / path]):
         if candidate.is_file():
             return str(candidate.resolve())
-    raise FineTuneError(f"{what} {value}: no such file (relative paths are tried from the working directory, "
-                        f"then from {tools_dir})")
+    raise HandOffError(f"{what} {value}: no such file (relative paths are tried from the working directory, "
+                       f"then from {tools_dir})")
 
 
 def pretrained_strict(model_cfg):
-    strict = model_cfg.get("PRETRAINED_STRICT", FINETUNE_DEFAULTS["PRETRAINED_STRICT"])
+    strict = model_cfg.get("PRETRAINED_STRICT", DETECTOR_DEFAULTS["PRETRAINED_STRICT"])
     if not isinstance(strict, bool):
-        raise FineTuneError(f"MODEL.PRETRAINED_STRICT = {strict!r}: True or False")
+        raise HandOffError(f"MODEL.PRETRAINED_STRICT = {strict!r}: True or False")
     return strict
 
 
@@ -131,7 +132,9 @@ def openpcdet_argv(argv, cfg, cfg_file, tools_dir):
 
 
 def run_openpcdet_script(tools_dir, argv, script="train.py"):
-    """Run OpenPCDet's tools/<script> as `python <script> argv` from tools/, in this process."""
+    """Run OpenPCDet's tools/<script> as `python <script> argv` from tools/, in this process (an entry point: the
+    spconv CPU patches apply first, as OpenPCDet's own modules run there)."""
+    spconv_cpu.apply()
     tools_dir = Path(tools_dir)
     saved = os.getcwd(), list(sys.argv), list(sys.path)
     os.chdir(tools_dir)
@@ -152,7 +155,7 @@ def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=pr
     from . import openpcdet
 
     if not openpcdet.available():
-        raise FineTuneError(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}")
+        raise HandOffError(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}")
     argv = list(sys.argv[1:] if argv is None else argv)
     tools_dir = Path(tools_dir).resolve() if tools_dir is not None else openpcdet_tools_dir()
     strict = pretrained_strict(cfg.MODEL)
@@ -192,7 +195,7 @@ def hand_detector_config_to_openpcdet(cfg, cfg_file, argv):
 
     try:
         code = hand_off(cfg, cfg_file, argv=argv)
-    except (FineTuneError, PretrainedLoadError) as err:
+    except (HandOffError, PretrainedLoadError) as err:
         raise SystemExit(f"{cfg_file}: {err}")
     raise SystemExit(code)
 
