@@ -28,9 +28,10 @@ from .load import POLICIES, LoadReport, load_pretrained
 
 __all__ = [
     "BEV_ENCODER_PREFIXES", "ENCODER_PREFIXES", "FIRST_LAYER_KEY", "GUESS_NOTE", "POLICIES", "SPCONV1_TO_KRSC",
-    "SPCONV1_TO_NATIVE", "XYZ", "EncoderStub", "LoadReport", "KeyPlan", "PretrainedLoadError", "TransferError", "TransferPlan", "apply_plan", "build_encoder",
-    "check_transfer", "convert_spconv1", "describe_encoder", "encoder_prefixes_of", "export_backbone",
-    "find_pretrain_features", "first_layer_hint", "format_encoder", "input_channel_order",
-    "load_detector_config", "load_pretrained", "mismatch_hints", "parse_feature_list", "plan_transfer",
-    "guess_features", "project_registries", "spconv_weight_keys", "stored_features",
+    "SPCONV1_TO_NATIVE", "XYZ", "apply_plan", "build_encoder", "check_transfer", "convert_spconv1",
+    "describe_encoder", "encoder_prefixes_of", "EncoderStub", "export_backbone", "find_pretrain_features",
+    "first_layer_hint", "format_encoder", "guess_features", "input_channel_order", "KeyPlan",
+    "load_detector_config", "load_pretrained", "LoadReport", "mismatch_hints", "parse_feature_list",
+    "plan_transfer", "PretrainedLoadError", "project_registries", "spconv_weight_keys", "stored_features",
+    "TransferError", "TransferPlan",
 ]
