@@ -71,12 +71,17 @@ SNAPSHOT = textwrap.dedent('''
         ("pcdet.models.detectors.detector3d_template", "Detector3DTemplate"))}
 
 
+    if sys.argv[1] == "with-pcdet":  # tests/test_openpcdet_bridge.py: pcdet must be there to compare
+        assert None not in PCDET_CLASSES.values(), f"pcdet does not import here: {PCDET_CLASSES}"
+
+
     def pcdet_objects(found):
         for prefix, cls in PCDET_CLASSES.items():
             if cls is not None:
                 callables_of(prefix, vars(cls), found)
-        for name in REGISTERED:
-            found.pop(name, None)
+        if sys.argv[1] != "with-pcdet":  # there the registration's replacements are what the test expects to see
+            for name in REGISTERED:
+                found.pop(name, None)
 
 
     def snapshot():

@@ -8,6 +8,7 @@ compiled ops are then stubbed, in spawn-started workers too (tests/openpcdet_sit
 returns its object unchanged (stock CenterHead calls it in its constructor).
 """
 import copy
+import json
 import logging
 import math
 import os
@@ -155,6 +156,16 @@ def test_registration():
     # registering twice changes nothing
     openpcdet.register()
     assert detectors.__all__["BEVMAE"] is openpcdet.OpenPCDetBEVMAE
+
+
+def test_import_with_openpcdet_replaces_the_three_dataset_methods_and_nothing_else():
+    """tests/test_import_side_effects.py's comparison, in a fresh interpreter where pcdet imports: of OpenPCDet's
+    DatasetTemplate and Detector3DTemplate, spconv and torch, only the three documented wrappers change."""
+    from test_import_side_effects import SNAPSHOT, run
+
+    changed = {line.split(":")[0] for line in json.loads(run(SNAPSHOT, "with-pcdet"))}
+    assert changed == {f"pcdet.datasets.dataset.DatasetTemplate.{name}"
+                       for name in ("__init__", "prepare_data", "collate_batch")}
 
 
 def test_stock_configs_take_openpcdet_paths(tmp_path):
