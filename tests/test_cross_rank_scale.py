@@ -67,6 +67,7 @@ def _worker(rank, port, out_file):
     grads = gradients(model, cells_of(rank))
     if rank == 0:
         torch.save({k.removeprefix("module."): g for k, g in grads.items()}, out_file)
+    dist.barrier()  # both ranks done with their collectives: gloo can abort if one tears down first
     dist.destroy_process_group()
 
 

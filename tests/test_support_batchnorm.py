@@ -81,6 +81,7 @@ def _worker(rank, port, out_file):
     grads = torch.autograd.grad((out * grad_out).sum(), (y, weight, bias))
     torch.save({"out": out.detach(), "grads": [g.detach() for g in grads], "mean": mean, "var": unbiased_var},
                f"{out_file}.{rank}")
+    dist.barrier()  # both ranks done with their collectives: gloo can abort if one tears down first
     dist.destroy_process_group()
 
 

@@ -47,6 +47,7 @@ def _worker(rank, port, out_file):
         dist.all_reduce(grad)
     if rank == 0:
         torch.save({"grads": grads, "running_var": encoder.conv4[0][1].running_var.clone()}, out_file)
+    dist.barrier()  # both ranks done with their collectives: gloo can abort if one tears down first
     dist.destroy_process_group()
 
 
