@@ -123,6 +123,61 @@ def test_decoded_peaks_land_on_targets():
     np.testing.assert_allclose(decode_peaks(t.heatmap, GRID, None)[0][1][0], [2.0, 2.8], atol=1e-6)
 
 
+
+# ----------------------------------------------------------------------------- boxes: targets, decoding, box AP
+
+def test_box_targets_of_a_hand_placed_box():
+    # z 1.0, l 4 / w 2 / h 1.5 -> log 1.386 / 0.693 / 0.405; heading pi/6 -> sin 0.5, cos 0.866.
+    t = build_targets(GRID, [[2.0, 3.0, 1.0, 4.0, 2.0, 1.5, math.pi / 6]], [0], num_classes=1)
+    np.testing.assert_allclose(t.box_targets[0], [1.0, math.log(4.0), math.log(2.0), math.log(1.5), 0.5,
+                                                  math.sqrt(3) / 2], rtol=1e-6)
+    np.testing.assert_allclose(t.boxes[0], [2.0, 3.0, 1.0, 4.0, 2.0, 1.5, math.pi / 6])
+
+
+def test_decoded_boxes_are_the_box_code_read_at_the_peak():
+    t = build_targets(GRID, [[2.0, 3.0, 1.0, 4.0, 2.0, 1.5, 2.5]], [0], num_classes=1)
+    offset = np.zeros((2, 8, 8), dtype=np.float32)
+    offset[:, 3, 2] = t.offsets[0]
+    box = np.zeros((6, 8, 8), dtype=np.float32)
+    box[:, 3, 2] = t.box_targets[0]
+    scores, xy, boxes = decode_peaks(t.heatmap, GRID, offset, top_k=5, box=box)[0]
+    np.testing.assert_allclose(boxes[0], [2.0, 3.0, 1.0, 4.0, 2.0, 1.5, 2.5], atol=1e-5)
+
+
+def _box_frame(scores, boxes):
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    return np.asarray(scores, dtype=np.float64), boxes[:, :2].copy(), boxes
+
+
+def test_box_ap_by_hand_iou_not_distance_decides():
+    # One true 4 x 2 car. Prediction A: centre 0.1 m off, right size -> IoU (3.9 * 2) / (8 + 8 - 7.8) = 0.951.
+    # Prediction B: centre exact, turned by 90 degrees -> overlap 2 x 2 = 4, IoU 4 / (8 + 8 - 4) = 1/3 < 0.5.
+    # Both lie within 1 m of the centre, so the centre AP cannot tell them apart; the box AP can.
+    truth = [np.array([[0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]])]
+    a_first = [_box_frame([0.9, 0.8], [[0.1, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 1.5708]])]
+    b_first = [_box_frame([0.8, 0.9], [[0.1, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, 1.5708]])]
+    from pcdet_bevmae.probe.metrics import box_average_precision, iou_threshold
+
+    assert box_average_precision(a_first, truth, 0.5) == pytest.approx(1.0)
+    assert box_average_precision(b_first, truth, 0.5) == pytest.approx(0.5)  # the hit at rank 2: precision 1/2
+    assert average_precision(b_first, truth, 1.0) == pytest.approx(1.0)     # B claims the centre first
+    assert box_average_precision(b_first, truth, 0.3) == pytest.approx(1.0)  # 1/3 >= 0.3: B is a hit there
+    assert iou_threshold("Vehicle") == 0.5 and iou_threshold("car") == 0.5
+    assert iou_threshold("Pedestrian") == 0.3 and iou_threshold("Cyclist") == 0.3
+
+
+def test_evaluate_gives_box_map_per_class_threshold():
+    # A pedestrian box 0.2 m off: IoU of two 0.8 x 0.8 squares shifted 0.2 m = 0.48 / 0.8 = 0.6 -> a hit at 0.3.
+    # A car turned 60 degrees from the truth: a miss at 0.5 (its IoU, below 0.5, is checked in test_box_iou).
+    ped = [[0.2, 0.0, 0.0, 0.8, 0.8, 1.7, 0.0]]
+    car = [[10.0, 0.0, 0.0, 4.0, 2.0, 1.5, math.pi / 3]]
+    preds = [[_box_frame([0.9], car), _box_frame([0.9], ped)]]
+    truths = [[np.array([[10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0]]), np.array([[0.0, 0.0, 0.0, 0.8, 0.8, 1.7, 0.0]])]]
+    result = evaluate(preds, truths, ["Vehicle", "Pedestrian"])
+    assert result["box_ap"] == {"Vehicle": 0.0, "Pedestrian": pytest.approx(1.0)}
+    assert result["box_map"] == pytest.approx(0.5) and result["box_iou"] == {"Vehicle": 0.5, "Pedestrian": 0.3}
+    assert result["probe_map"] == pytest.approx(1.0)  # both centres within 1 m
+
 # ----------------------------------------------------------------------------- the frozen encoder
 
 PROBE_RANGE = [-6.4, -6.4, -2.0, 6.4, 6.4, 4.0]  # 64 x 64 x 40 voxels of 0.2 m -> 8 x 8 BEV cells of 1.6 m
@@ -205,4 +260,29 @@ def test_command_line_compare(tiny_scenes, tmp_path, capsys, one_thread):
               str(tmp_path / "cache"), "--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)])
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1].startswith("probe_map=") and any(line.startswith("difference  mean") for line in out)
-    assert len(list((tmp_path / "cache").glob("*/*.npy"))) == 3 * 4  # 1 checkpoint + 2 random encoders, 4 frames
+    assert len(list((tmp_path / "cache").glob("*/*/*.npy"))) == 3 * 4  # 1 checkpoint + 2 random encoders, 4 frames
+
+
+def test_cached_held_out_features_are_not_the_labelled_frames_of_the_same_id(tiny_scenes, tmp_path, one_thread):
+    """Generated sets share frame ids (every set's first frame is 000000...): with --cache_dir and --val_data the
+    held-out maps must be those of the held-out data, as computed without a cache."""
+    import shutil
+
+    from pcdet_bevmae.demo import write_waymo_processed
+    from pcdet_bevmae.probe import run
+
+    other = tmp_path / "other_scenes"
+    write_waymo_processed(other, num_sequences=2, frames_per_sequence=2, seed=11, num_beams=16, azimuth_steps=256,
+                          processed_tag="waymo_processed_data_v0_5_0", progress=False, max_range=12.0)
+    cfg = _demo_cfg(tiny_scenes)
+    cached = run.ProbeSetup(cfg, tiny_scenes, _opts(val_data=str(other), cache_dir=str(tmp_path / "cache")))
+    plain = run.ProbeSetup(cfg, tiny_scenes, _opts(val_data=str(other)))
+    assert [cached.train.frame_id(k) for k in range(2)] == [cached.val.frame_id(k) for k in range(2)]  # ids repeat
+    model, key = cached.encoder(seed=0)
+    train, val = cached.features(model, key)
+    train_plain, val_plain = plain.features(model, key)
+    assert torch.equal(train, train_plain) and torch.equal(val, val_plain)
+    assert not torch.equal(train, val)
+    again_train, again_val = cached.features(model, key)  # now read back from the cache
+    assert torch.equal(again_val, val_plain) and torch.equal(again_train, train_plain)
+    shutil.rmtree(other)

@@ -112,7 +112,7 @@ def test_encoder_receives_gradients_with_its_own_lr(tiny_scenes, one_thread):  #
     assert sum(p.numel() for p in groups[1]["params"]) > 100_000  # the sparse backbone is in it
 
     net.train()
-    logits, _ = net(setup.train_samples[2].batch([0, 1]))
+    logits, _, _ = net(setup.train_samples[2].batch([0, 1]))
     logits.sum().backward()
     conv_input = [p for n, p in net.named_parameters() if n.startswith("encoder.1.") and p.dim() > 1][0]
     assert conv_input.grad is not None and conv_input.grad.abs().sum() > 0
@@ -176,7 +176,8 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     out = capsys.readouterr().out
     assert "difference [95 % CI]" in out
     payload = json.loads((tmp_path / "sweep.json").read_text())
-    assert len(payload["runs"]) == 2 * 2 * 2 and [s["train_frames"] for s in payload["summary"]] == [1, 2]
+    assert len(payload["runs"]) == 2 * 2 * 2 and [s["train_frames"] for s in
+                                                  payload["summary"]["box_map"]["paired"]] == [1, 2]
     assert len({tuple(r["train_frame_ids"]) for r in payload["runs"] if r["point"] == 1}) == 1
     assert (tmp_path / "sweep.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -189,7 +190,7 @@ def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noq
     def scores(runs):
         return {(r["init"], r["point"], r["seed"]): r["probe_map"] for r in runs}
     assert scores(joined["runs"]) == scores(payload["runs"])        # as when both ran in one process
-    assert [s["difference"] for s in joined["summary"]] == [s["difference"] for s in payload["summary"]]
+    assert json.dumps(joined["summary"], sort_keys=True) == json.dumps(payload["summary"], sort_keys=True)  # NaN too
 
     cli.main(common + ["--random", "--train_frames", "2", "--json", str(tmp_path / "abl.json"),
                        "--variant", "full", DEMO_CFG, str(ckpt), "--variant", "no_token",
@@ -251,3 +252,48 @@ def test_parse_frames():
     with pytest.raises(Exception):
         study.parse_frames("0")
     assert np.isnan(study.class_map({"ap": {"Cyclist": {"1.0": float("nan"), "2.0": 0.5}}}, "Cyclist"))
+
+
+def test_parse_encoder_rates():
+    from pcdet_bevmae.probe.cli import parse_best_rates, parse_rates
+
+    assert parse_rates(None, 0.002) == [0.0002] and parse_rates("2e-4,6.7e-4,2e-3", 1.0) == [2e-4, 6.7e-4, 2e-3]
+    assert parse_best_rates("pretrained=2e-4,random=2e-3") == {"pretrained": 2e-4, "random": 2e-3}
+    for bad in ("x", "0,1e-3", "-1"):
+        with pytest.raises(ValueError, match="--encoder_lr"):
+            parse_rates(bad, 1.0)
+    for bad in ("pretrained=1e-3", "pretrained=1e-3,random=x", "pretrained=1e-3,random=0"):
+        with pytest.raises(ValueError, match="--best_encoder_lr"):
+            parse_best_rates(bad)
+
+
+def test_the_grid_runs_every_init_at_every_rate_and_a_test_run_the_chosen_ones(tiny_scenes, tmp_path, monkeypatch,
+                                                                               one_thread):  # noqa: F811
+    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.probe import cli
+
+    setup = _setup(tiny_scenes)
+    ckpt = tmp_path / "ckpt.pth"
+    save_checkpoint(checkpoint_state(finetune.build_probe_model(setup.cfg, setup.setups[2].train.dataset,
+                                                                 seed=5)), ckpt)
+    seen = []
+    real = study.finetune_once
+
+    def spy(modules, *args, **kw):
+        seen.append(args[7].encoder_lr)                             # opts, as the optimizer gets it
+        return real(modules, *args, **kw)
+    monkeypatch.setattr(study, "finetune_once", spy)
+    common = ["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--finetune", "--seeds", "1", "--steps", "1",
+              "--batch_size", "2", "--hidden", "8", "--train_frames", "1", "--compare", str(ckpt)]
+    tail = ["--set", "DATA_CONFIG.POINT_CLOUD_RANGE", str(PROBE_RANGE)]
+    payload = cli.main(common + ["--encoder_lr", "1e-4,1e-3"] + tail)
+    assert sorted((r["init"], r["encoder_lr"]) for r in payload["runs"]) == [
+        ("pretrained", 1e-4), ("pretrained", 1e-3), ("random", 1e-4), ("random", 1e-3)]
+    assert sorted(seen) == [1e-4, 1e-4, 1e-3, 1e-3]
+    seen.clear()
+    payload = cli.main(common + ["--best_encoder_lr", "pretrained=1e-4,random=1e-3"] + tail)
+    assert sorted((r["init"], r["encoder_lr"]) for r in payload["runs"]) == [
+        ("pretrained", 1e-4), ("random", 1e-4), ("random", 1e-3)]
+    assert sorted(seen) == [1e-4, 1e-4, 1e-3]
+    assert set(payload["summary"]["box_map"]) == {"same rate", "each at its best"}
+    assert len(payload["provenance"]["ckpt_sha256"]) == 64

@@ -32,7 +32,7 @@ def test_two_halves_make_the_table_of_the_whole(tmp_path, capsys):
     table, merged = report_runs([a, b], tmp_path / "all.json")
     diff = np.array([0.1, 0.15, 0.2, 0.05, 0.15])
     half = 2.7764 * diff.std(ddof=1) / np.sqrt(5)                 # t_{0.975, 4}
-    (row,) = merged["summary"]
+    (row,) = merged["summary"]["probe_map"]["paired"]
     np.testing.assert_allclose(row["difference"], [diff.mean(), diff.std(ddof=1), diff.mean() - half,
                                                    diff.mean() + half], rtol=1e-9)
     assert row["wins"] == 5 and merged["seeds"] == [0, 1, 2, 3, 4] and len(merged["runs"]) == 10
@@ -46,7 +46,7 @@ def test_a_point_run_later_with_fewer_seeds_has_its_own_interval(tmp_path):
     full = sweep_file(tmp_path / "a.json", [0, 1, 2, 3], [0.5, 0.6, 0.7, 0.6], [0.4, 0.45, 0.5, 0.5])
     later = sweep_file(tmp_path / "b.json", [0, 1], [0.3, 0.5], [0.4, 0.4], point=16)
     table, merged = report_runs([full, later])
-    eight, sixteen = merged["summary"]
+    eight, sixteen = merged["summary"]["probe_map"]["paired"]
     assert eight["seeds"] == [0, 1, 2, 3] and eight["wins"] == 4
     diff = np.array([-0.1, 0.1])
     half = 12.7062 * diff.std(ddof=1) / np.sqrt(2)                # t_{0.975, 1}
@@ -109,3 +109,62 @@ def test_a_run_that_scored_otherwise_in_another_file_is_refused(tmp_path):
     without_random = ablation_file(tmp_path / "d.json", [1], {"a": [0.55]})
     with pytest.raises(ProbeError, match="every seed"):  # random init has no run at seed 1
         report_runs([first, without_random])
+
+
+# ----------------------------------------------------------------------------- the encoder-lr grid, provenance
+
+def grid_file(path, arms, seeds=(0, 1, 2), best=None, provenance=None):
+    """arms: {(init, encoder lr): [box_map per seed]} at 2 labelled frames."""
+    runs = []
+    for (init, rate), values in arms.items():
+        for s, v in zip(seeds, values):
+            r = dict(record(init, s, 0.5, point=2), encoder_lr=rate, box_map=v,
+                     box_ap={name: v for name in CLASSES}, box_iou={name: 0.5 for name in CLASSES})
+            runs.append(r)
+    payload = {"kind": "finetune_sweep", "ckpt": "x.pth", "seeds": list(seeds), "held_out_frames": ["f0", "f1"],
+               "args": {"steps": 24, "best_encoder_lr": best}, "summary": {}, "runs": runs, "seconds": 1.0,
+               "provenance": provenance or {"ckpt_sha256": "aa", "held_out_data": "/d/val",
+                                            "held_out_frames_digest": "h1", "labelled_data": "/d/lab"}}
+    path.write_text(json.dumps(payload))
+    return path
+
+
+VALIDATION = {("pretrained", 1e-4): [0.5, 0.6, 0.7], ("pretrained", 1e-3): [0.4, 0.5, 0.5],
+              ("random", 1e-4): [0.3, 0.3, 0.4], ("random", 1e-3): [0.45, 0.5, 0.5]}
+
+
+def test_validation_grid_chooses_per_init_and_pairs_same_rate_and_each_at_its_best(tmp_path):
+    # Means: pre-trained 0.600 at 1e-4, 0.467 at 1e-3 -> 1e-4; random 0.333 at 1e-4, 0.483 at 1e-3 -> 1e-3.
+    table, merged = report_runs([grid_file(tmp_path / "v.json", VALIDATION)])
+    assert "--best_encoder_lr pretrained=0.0001,random=0.001" in table
+    (same,) = merged["summary"]["box_map"]["same rate"]            # both at 1e-4: 0.2, 0.3, 0.3
+    (best,) = merged["summary"]["box_map"]["each at its best"]     # 1e-4 against 1e-3: 0.05, 0.1, 0.2
+    for row, diff in ((same, np.array([0.2, 0.3, 0.3])), (best, np.array([0.05, 0.1, 0.2]))):
+        half = 4.3027 * diff.std(ddof=1) / np.sqrt(3)
+        np.testing.assert_allclose(row["difference"], [diff.mean(), diff.std(ddof=1), diff.mean() - half,
+                                                       diff.mean() + half], rtol=1e-9)
+    assert same["encoder_lr"] == [1e-4, 1e-4] and best["encoder_lr"] == [1e-4, 1e-3]
+
+
+def test_a_test_run_pairs_at_the_rates_the_validation_chose(tmp_path):
+    best = {"pretrained": 1e-4, "random": 1e-3}
+    arms = {("pretrained", 1e-4): [0.5, 0.5, 0.6], ("random", 1e-4): [0.4, 0.4, 0.4],
+            ("random", 1e-3): [0.6, 0.6, 0.6]}                     # here random init is better at its rate
+    table, merged = report_runs([grid_file(tmp_path / "t.json", arms, best=best)])
+    assert "--best_encoder_lr" not in table                         # nothing is chosen on test frames
+    np.testing.assert_allclose(merged["summary"]["box_map"]["same rate"][0]["difference"][0], 0.4 / 3, rtol=1e-9)
+    np.testing.assert_allclose(merged["summary"]["box_map"]["each at its best"][0]["difference"][0], -0.2 / 3,
+                               rtol=1e-9)
+    other = grid_file(tmp_path / "o.json", arms, seeds=(3, 4, 5), best={"pretrained": 1e-4, "random": 1e-4})
+    with pytest.raises(ProbeError, match="best_encoder_lr"):
+        report_runs([tmp_path / "t.json", other])
+
+
+@pytest.mark.parametrize("key", ["ckpt_sha256", "held_out_data", "held_out_frames_digest", "labelled_data"])
+def test_files_of_another_checkpoint_or_other_data_are_not_joined(tmp_path, key):
+    base = {"ckpt_sha256": "aa", "held_out_data": "/d/val", "held_out_frames_digest": "h1", "labelled_data": "/d/lab"}
+    a = grid_file(tmp_path / "a.json", VALIDATION, provenance=base)
+    b = grid_file(tmp_path / "b.json", VALIDATION, seeds=(3, 4, 5), provenance=dict(base, **{key: "other"}))
+    report_runs([a, grid_file(tmp_path / "c.json", VALIDATION, seeds=(3, 4, 5), provenance=base)])
+    with pytest.raises(ProbeError, match=key):
+        report_runs([a, b])

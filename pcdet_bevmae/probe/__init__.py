@@ -8,6 +8,7 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 
 - `targets`: the Gaussian heatmap / offset targets on the BEV cells (geometry.BevCells)
 - `metrics`: peak decoding and center-distance AP
+- `box_iou`: BEV IoU of rotated boxes (x, y, l, w, heading)
 - `features`: the frozen encoder, probe datasets, labels and the BEV feature cache
 - `head`: the probe head and its loss
 - `run`: the frozen-encoder protocol and its table

@@ -41,6 +41,8 @@ def build_parser():
     parser.add_argument("--min_points", type=int, default=1, help="drop boxes with fewer lidar points")
     parser.add_argument("--top_k", type=int, default=50, help="peaks kept per class and frame")
     parser.add_argument("--no_offset", action="store_true", help="no sub-cell offset head (peaks at cell centers)")
+    parser.add_argument("--no_box", action="store_true",
+                        help="no box code (z, size, heading) in the head: centre-distance AP only, no box AP")
     parser.add_argument("--classes", default=None, help="comma-separated classes to probe (default CLASS_NAMES)")
     parser.add_argument("--cache_dir", default=None, help="keep BEV features as .npy here (default: in memory)")
     parser.add_argument("--json", default=None, help="also write the results to this file")
@@ -58,7 +60,13 @@ def build_parser():
                       help="the sweep's inits: both (default), or one of them, to run the two in separate processes "
                            "and join their JSON files with --report")
     tune.add_argument("--steps", type=int, default=60, help="optimizer steps per run, the same for every point")
-    tune.add_argument("--encoder_lr", type=float, default=None, help="encoder learning rate (default: --lr / 10)")
+    tune.add_argument("--encoder_lr", default=None,
+                      help="encoder learning rate, or a comma-separated grid (every init runs at each rate; --report "
+                           "then chooses per init on these held-out frames); default --lr / 10")
+    tune.add_argument("--best_encoder_lr", default=None, metavar="pretrained=LR,random=LR",
+                      help="the encoder lrs a validation grid chose per init (its --report prints this): the "
+                           "pre-trained init runs at its rate, random init at both, for the 'same rate' and "
+                           "'each at its best' tables; overrides --encoder_lr")
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
     tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
     tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")
@@ -90,8 +98,8 @@ def main(argv=None):
     if "--report" in argv:
         return report_main(argv)
     args = build_parser().parse_args(argv)
-    if args.seeds < 1 or args.epochs < 1:
-        raise SystemExit("--seeds and --epochs must be positive")
+    if args.seeds < 1 or args.epochs < 1 or (args.val_frames is not None and args.val_frames < 1):
+        raise SystemExit("--seeds, --epochs and --val_frames must be positive")
     cfg = load_cfg(args)
     seeds = list(range(args.seed, args.seed + args.seeds))
     if args.diagnose:
@@ -192,8 +200,11 @@ def finetune_main(args, cfg, seeds):
 
     if args.steps < 1 or args.warmup_steps < 0:
         raise SystemExit("--steps must be positive and --warmup_steps not negative")
-    if args.encoder_lr is None:
-        args.encoder_lr = args.lr / 10
+    try:
+        args.encoder_lr = parse_rates(args.encoder_lr, args.lr)
+        args.best_encoder_lr = parse_best_rates(args.best_encoder_lr)
+    except ValueError as err:
+        raise SystemExit(f"probe: {err}")
     try:
         if args.val_data:
             args.val_data = str(resolve_data(args, cfg, args.val_data))
@@ -211,6 +222,36 @@ def finetune_main(args, cfg, seeds):
         return run_sweep(cfg, data_path, args.compare, args, seeds)
     except (ProbeError, CheckpointError, FileNotFoundError, ValueError) as err:
         raise SystemExit(f"probe: {err}")
+
+
+def parse_rates(text, lr):
+    """'2e-4,2e-3' -> [0.0002, 0.002]; None -> [lr / 10]."""
+    if text is None:
+        return [lr / 10]
+    try:
+        rates = [float(v) for v in str(text).split(",") if v.strip()]
+    except ValueError:
+        rates = []
+    if not rates or min(rates) <= 0:
+        raise ValueError(f"--encoder_lr {text!r}: positive numbers, comma-separated (e.g. 2e-4,6.7e-4,2e-3)")
+    return list(dict.fromkeys(rates))
+
+
+def parse_best_rates(text):
+    """'pretrained=2e-4,random=2e-3' -> {'pretrained': 0.0002, 'random': 0.002}; None -> None."""
+    if text is None:
+        return None
+    out = {}
+    for part in str(text).split(","):
+        init, _, value = part.partition("=")
+        try:
+            out[init.strip()] = float(value)
+        except ValueError:
+            pass
+    if set(out) != {"pretrained", "random"} or min(out.values()) <= 0:
+        raise ValueError(f"--best_encoder_lr {text!r}: give pretrained=LR,random=LR (positive numbers), as a "
+                         "validation --report prints it")
+    return out
 
 
 def _jsonable(result):

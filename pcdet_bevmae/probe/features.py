@@ -77,7 +77,9 @@ def spread(available, wanted):
     """`wanted` indices of range(available), evenly spread (all of them when wanted is None or too many)."""
     if wanted is None or wanted >= available:
         return list(range(available))
-    if wanted < 1:
+    if wanted == 0:
+        return []
+    if wanted < 0:
         raise ProbeError(f"asked for {wanted} frames: at least 1")
     return sorted(set(np.round(np.linspace(0, available - 1, wanted)).astype(int).tolist()))
 
@@ -132,7 +134,7 @@ def open_frames(data_cfg, train_frames=None, val_frames=None, val_data_path=None
     of DATA_PATH."""
     kind = data_cfg.get("DATASET")
     if val_data_path is not None:
-        train, _ = open_frames(data_cfg, train_frames, 1)
+        train, _ = open_frames(data_cfg, train_frames, 0)  # every frame of DATA_PATH may train
         other = copy.deepcopy(data_cfg)
         other.DATA_PATH = str(val_data_path)
         held = _all_frames(other, kind)
@@ -257,14 +259,34 @@ def file_digest(path):
     return sha.hexdigest()[:16]
 
 
+def file_sha256(path):
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return sha.hexdigest()
+
+
+def list_digest(items):
+    """SHA-256 of a list of names (frame ids), order included."""
+    return hashlib.sha256(json.dumps([str(v) for v in items]).encode()).hexdigest()
+
+
 def config_digest(*parts):
     return hashlib.sha1(json.dumps([to_plain(p) for p in parts], sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+def data_key(frames):
+    """The cache folder of a FrameSet's data: frame ids repeat across data paths (generated sets all start at
+    000000), so features are kept per resolved DATA_PATH."""
+    root = str(Path(frames.dataset.root_path).resolve())
+    return Path(root).name + "-" + hashlib.sha256(root.encode()).hexdigest()[:12]
+
+
 def extract_features(modules, frames, cache_dir=None, encoder_key=None, device="cpu"):
     """[N, C, H, W] float32 BEV maps of the frames, computed once: with `cache_dir`, read from / written to
-    `cache_dir/<encoder_key>/<frame_id>.npy`."""
-    folder = Path(cache_dir) / encoder_key if cache_dir is not None else None
+    `cache_dir/<encoder_key>/<data key>/<frame_id>.npy` (written to a temp file, then renamed)."""
+    folder = Path(cache_dir) / encoder_key / data_key(frames) if cache_dir is not None else None
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
     maps = []
@@ -275,6 +297,8 @@ def extract_features(modules, frames, cache_dir=None, encoder_key=None, device="
             continue
         bev = encode_frame(modules, frames.dataset[frames.indices[k]], device)
         if path is not None:
-            np.save(path, bev.numpy())
+            tmp = path.with_name(path.stem + ".tmp.npy")
+            np.save(tmp, bev.numpy())
+            tmp.replace(path)
         maps.append(bev)
     return torch.stack(maps)

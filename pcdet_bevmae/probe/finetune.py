@@ -26,7 +26,7 @@ import torch
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
 from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_probe_encoder
-from .head import ProbeHead, focal_loss, offset_loss
+from .head import ProbeHead, batch_centers, probe_loss
 from .metrics import THRESHOLDS, evaluate
 from .run import predict
 
@@ -196,7 +196,7 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     num_classes = len(class_names)
     torch.manual_seed(seed)
     head = ProbeHead(modules[-1].num_bev_features, num_classes, hidden=opts.hidden,
-                     predict_offset=not opts.no_offset)
+                     predict_offset=not opts.no_offset, predict_box=not getattr(opts, "no_box", False))
     net = FinetuneNet(modules, head)
     feats = recalibrate_bn(net, train_samples, opts.batch_size)
     if feats.shape[1] != head.conv1.in_channels:
@@ -224,14 +224,8 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
                 bev = net.bev(batch)
         else:
             bev = net.bev(batch)
-        logits, offset = net.head(bev)
-        centers = [np.column_stack([np.full(len(train_targets[i].centers), b), train_targets[i].centers])
-                   for b, i in enumerate(idx)]
-        centers = torch.from_numpy(np.concatenate(centers).astype(np.int64)).reshape(-1, 4)
-        offsets = torch.from_numpy(np.concatenate([train_targets[i].offsets for i in idx])).reshape(-1, 2)
-        loss = focal_loss(logits, heat[idx], len(centers))
-        if offset is not None:
-            loss = loss + offset_loss(offset, centers, offsets, len(centers))
+        centers, offsets, boxes = batch_centers(train_targets, idx)
+        loss = probe_loss(net.head(bev), heat[idx], centers, offsets, boxes)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)

@@ -4,7 +4,10 @@ import json
 from pathlib import Path
 
 from .features import ProbeError
-from .study import ablation_table, sweep_table
+from .study import ablation_table, sweep_report, write_json
+
+# Provenance entries that every joined file must share (files written before they existed have none).
+SHARED_PROVENANCE = ("ckpt_sha256", "held_out_data", "held_out_frames_digest", "labelled_data")
 
 
 def _unique_runs(records):
@@ -12,7 +15,7 @@ def _unique_runs(records):
     every ablation file reruns) is kept once, and must have scored the same in both."""
     kept = {}
     for r in records:
-        key = (r.get("variant", r.get("init")), r.get("point"), r["seed"])
+        key = (r.get("variant", r.get("init")), r.get("point"), r["seed"], r.get("encoder_lr"))
         if key in kept and kept[key]["probe_map"] != r["probe_map"]:
             raise ProbeError(f"--report: run {key} scored {kept[key]['probe_map']} and {r['probe_map']} in two "
                              "files: not the same protocol")
@@ -32,12 +35,15 @@ def report_runs(paths, out_json=None):
     drawn = {bool(p["args"].get("draw_frames", False)) for p in payloads}
     if len(steps) != 1 or len(frames) != 1 or len(drawn) != 1:
         raise ProbeError("--report: the files differ in --steps, in their held-out frames or in --draw_frames")
+    check_provenance(paths, payloads)
     records = _unique_runs(r for p in payloads for r in p["runs"])
     seeds = sorted({r["seed"] for r in records})
     if kinds == {"finetune_sweep"}:
-        points = sorted({r["point"] for r in records})
+        best = {json.dumps(p["args"].get("best_encoder_lr"), sort_keys=True) for p in payloads}
+        if len(best) != 1:
+            raise ProbeError(f"--report: the files were run with different --best_encoder_lr: {sorted(best)}")
         class_names = list(records[0]["ap"])
-        table, summary = sweep_table(records, points, seeds, class_names)
+        table, summary, _ = sweep_report(records, seeds, class_names, json.loads(best.pop()))
     else:
         variants = list(dict.fromkeys(v[0] for p in payloads for v in p["variants"]))
         if any(len({r["seed"] for r in records if r["variant"] == name}) != len(seeds)
@@ -46,5 +52,20 @@ def report_runs(paths, out_json=None):
         table, summary = ablation_table(records, variants, seeds)
     merged = dict(payloads[0], runs=records, seeds=seeds, summary=summary, merged_from=[str(p) for p in paths])
     if out_json:
-        Path(out_json).write_text(json.dumps(merged, indent=2, default=str) + "\n")
+        write_json(out_json, merged)
     return table, merged
+
+
+def check_provenance(paths, payloads):
+    """Refuse files whose checkpoint, held-out data or labelled data differ (by SHA-256 and path)."""
+    for key in SHARED_PROVENANCE:
+        values = {}
+        for path, payload in zip(paths, payloads):
+            value = payload.get("provenance", {}).get(key)
+            if key == "ckpt_sha256" and value is None:
+                continue  # a file of random-init runs alone names no checkpoint
+            values.setdefault(value, []).append(str(path))
+        if len(values) > 1:
+            listed = "; ".join(f"{v}: {', '.join(p)}" for v, p in values.items())
+            raise ProbeError(f"--report: the files differ in {key} ({listed}): runs of other data or another "
+                             "checkpoint are not joined")

@@ -15,7 +15,7 @@ from ..defaults import ENCODER_STRIDES
 from ..geometry import BevCells
 from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_probe_encoder, open_frames, probe_data_config)
-from .head import ProbeHead, focal_loss, offset_loss
+from .head import ProbeHead, batch_centers, probe_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
 from .targets import build_targets
 
@@ -35,15 +35,16 @@ def frame_targets(frames, grid, class_names, min_radius=1, min_points=1):
 
 
 def truths_of(targets, num_classes):
-    """Per frame, per class, the true centers [G, 2] (metres)."""
-    return [[t.centers_xy[t.centers[:, 0] == c] for c in range(num_classes)] for t in targets]
+    """Per frame, per class, the true boxes [G, 7] (x, y, z, l, w, h, heading; metres)."""
+    return [[t.boxes[t.centers[:, 0] == c] for c in range(num_classes)] for t in targets]
 
 
 def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_size=4, hidden=64,
-               predict_offset=True):
+               predict_offset=True, predict_box=False):
     """A ProbeHead trained on cached features [N, C, H, W]; returns (head, per-epoch mean losses)."""
     torch.manual_seed(seed)
-    head = ProbeHead(features.shape[1], num_classes, hidden=hidden, predict_offset=predict_offset)
+    head = ProbeHead(features.shape[1], num_classes, hidden=hidden, predict_offset=predict_offset,
+                     predict_box=predict_box)
     head.set_normalization(features.mean(dim=(0, 2, 3)), features.std(dim=(0, 2, 3)))
     heat = torch.from_numpy(np.stack([t.heatmap for t in targets]))
     optimizer = torch.optim.Adam(head.parameters(), lr=lr)
@@ -55,15 +56,8 @@ def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_s
         losses = []
         for start in range(0, len(order), batch_size):
             idx = order[start:start + batch_size]
-            centers = [np.column_stack([np.full(len(targets[i].centers), b), targets[i].centers])
-                       for b, i in enumerate(idx.tolist())]
-            centers = torch.from_numpy(np.concatenate(centers).astype(np.int64)).reshape(-1, 4)
-            offsets = torch.from_numpy(np.concatenate([targets[i].offsets for i in idx.tolist()])).reshape(-1, 2)
-            logits, offset = head(features[idx])
-            num_pos = len(centers)
-            loss = focal_loss(logits, heat[idx], num_pos)
-            if predict_offset:
-                loss = loss + offset_loss(offset, centers, offsets, num_pos)
+            centers, offsets, boxes = batch_centers(targets, idx.tolist())
+            loss = probe_loss(head(features[idx]), heat[idx], centers, offsets, boxes)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -77,16 +71,18 @@ def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_s
 def predict(head, features, grid, top_k=50, batch_size=8):
     preds = []
     for start in range(0, len(features), batch_size):
-        logits, offset = head(features[start:start + batch_size])
+        logits, offset, box = head(features[start:start + batch_size])
         scores = torch.sigmoid(logits)
         for b in range(len(scores)):
-            preds.append(decode_peaks(scores[b], grid, None if offset is None else offset[b], top_k=top_k))
+            preds.append(decode_peaks(scores[b], grid, None if offset is None else offset[b], top_k=top_k,
+                                      box=None if box is None else box[b]))
     return preds
 
 
 def probe_once(train_feats, train_targets, val_feats, val_truths, grid, class_names, seed, opts):
     head, history = train_head(train_feats, train_targets, len(class_names), seed, epochs=opts.epochs, lr=opts.lr,
-                               batch_size=opts.batch_size, hidden=opts.hidden, predict_offset=not opts.no_offset)
+                               batch_size=opts.batch_size, hidden=opts.hidden, predict_offset=not opts.no_offset,
+                               predict_box=not getattr(opts, "no_box", False))
     result = evaluate(predict(head, val_feats, grid, top_k=opts.top_k), val_truths, class_names, THRESHOLDS)
     result["loss_first_epoch"], result["loss_last_epoch"] = history[0], history[-1]
     return result

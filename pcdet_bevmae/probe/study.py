@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .features import ProbeError
+from .features import ProbeError, file_sha256, list_digest
 from .finetune import Samples, build_encoder, finetune_once, mean_interval, paired_interval
 from .run import ProbeSetup, log
 
@@ -91,12 +91,19 @@ class FinetuneSetup:
             return setup.grid, [setup.train_targets[i] for i in idx], setup.val_truths
         return check
 
-    def run(self, n, seed, ckpt=None):
+    def run(self, n, seed, ckpt=None, encoder_lr=None):
         setup, idx = self.frames(n, seed)
         samples = self.train_samples[None if self.draw else n].subset(idx)
         modules = build_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
+        opts = copy.copy(self.opts)
+        rate = encoder_lr if encoder_lr is not None else self.opts.encoder_lr
+        if isinstance(rate, (list, tuple)):
+            if len(rate) != 1:
+                raise ProbeError(f"--encoder_lr {rate}: the ablations run at one encoder lr")
+            rate = rate[0]
+        opts.encoder_lr = rate
         result = finetune_once(modules, samples, [setup.train_targets[i] for i in idx], self.val_samples,
-                               setup.val_truths, setup.grid, self.class_names, seed, self.opts,
+                               setup.val_truths, setup.grid, self.class_names, seed, opts,
                                ensure_grid=self.ensure_grid(setup, idx))
         result.update(train_frames=len(idx), seed=seed, train_frame_ids=[setup.train.frame_id(k) for k in idx])
         return result
@@ -110,6 +117,8 @@ def _record(result, init, label=None):
            "loss_first": result["loss_first"], "loss_last": result["loss_last"],
            "loss_curve": [round(v, 4) for v in result.get("losses", [])],
            "seconds": round(result["seconds"], 2), "train_frame_ids": result["train_frame_ids"]}
+    if "box_map" in result:
+        out.update(box_map=result["box_map"], box_ap=dict(result["box_ap"]), box_iou=dict(result["box_iou"]))
     if label is not None:
         out["variant"] = label
     return out
@@ -136,7 +145,46 @@ def _fmt_ci(mean, low, high):
 
 # ----------------------------------------------------------------------------- sweep
 
-def sweep_table(records, points, seeds, class_names):
+METRICS = {"box_map": "box AP (BEV rotated IoU 0.5 vehicles / 0.3 small classes, mean over classes)",
+           "probe_map": "centre-distance AP (mean of AP@1m and AP@2m over classes)"}
+
+
+def rate_of(record):
+    """The encoder lr of a run (None in files written before the lr grid)."""
+    return record.get("encoder_lr")
+
+
+def metrics_of(records):
+    """The metrics every run has, detection first."""
+    return [m for m in METRICS if records and all(m in r and r[m] is not None for r in records)]
+
+
+def class_score(record, name, metric):
+    if metric == "box_map":
+        value = record["box_ap"][name]
+        return float("nan") if value is None else float(value)
+    return class_map(record, name)
+
+
+def _fmt_rate(rate):
+    return "lr/10 (default)" if rate is None else f"{rate:g}"
+
+
+def arm(records, init, point, rate):
+    return {r["seed"]: r for r in records if r["init"] == init and r["point"] == point and rate_of(r) == rate}
+
+
+def single_rate(records, init):
+    rates = sorted({rate_of(r) for r in records if r["init"] == init}, key=lambda v: -1 if v is None else v)
+    if len(rates) != 1:
+        raise ProbeError(f"{init} runs at encoder lrs {rates}: name the ones to pair (--best_encoder_lr)")
+    return rates[0]
+
+
+def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=None):
+    """The paired table of one metric: pre-trained at rates[0] against random init at rates[1] (default: the one
+    rate each init ran at)."""
+    rates = rates or (single_rate(records, "pretrained"), single_rate(records, "random"))
     rows = []
     head = (f"{'frames':>6s}  {'pre-trained':>15s}  {'random':>15s}  {'difference [95 % CI]':>26s}  {'wins':>5s}  "
             + "  ".join(f"{'d ' + name:>11s}" for name in class_names))
@@ -144,31 +192,91 @@ def sweep_table(records, points, seeds, class_names):
     rows.append("-" * len(head))
     summary = []
     for n in points:
-        pre = {r["seed"]: r for r in records if r["init"] == "pretrained" and r["point"] == n}
-        rnd = {r["seed"]: r for r in records if r["init"] == "random" and r["point"] == n}
+        pre, rnd = arm(records, "pretrained", n, rates[0]), arm(records, "random", n, rates[1])
         if set(pre) != set(rnd):
             raise ProbeError(f"{n} labelled frames: pre-trained runs at seeds {sorted(pre)}, random init at "
                              f"{sorted(rnd)}: the paired difference needs both at every seed")
         point_seeds = [s for s in seeds if s in pre]   # a point run later may have fewer seeds (--report)
-        a = [pre[s]["probe_map"] for s in point_seeds]
-        b = [rnd[s]["probe_map"] for s in point_seeds]
+        if not point_seeds:
+            continue
+        a = [pre[s][metric] for s in point_seeds]
+        b = [rnd[s][metric] for s in point_seeds]
         pm, psd, plo, phi = mean_interval(a)
         rm, rsd, rlo, rhi = mean_interval(b)
         dm, dsd, dlo, dhi = paired_interval(a, b)
         wins = sum(x > y for x, y in zip(a, b))
-        per_class = [_nanmean([class_map(pre[s], c) - class_map(rnd[s], c) for s in point_seeds])
+        per_class = [_nanmean([class_score(pre[s], c, metric) - class_score(rnd[s], c, metric) for s in point_seeds])
                      for c in class_names]
         frames = pre[point_seeds[0]]["train_frames"]
         rows.append(f"{frames:>6d}  {_fmt(pm, psd):>15s}  {_fmt(rm, rsd):>15s}  {_fmt_ci(dm, dlo, dhi):>26s}  "
                     f"{f'{wins}/{len(point_seeds)}':>5s}  " + "  ".join(f"{v:>+11.3f}" for v in per_class))
         summary.append({"train_frames": frames, "pretrained": [pm, psd, plo, phi], "random": [rm, rsd, rlo, rhi],
-                        "difference": [dm, dsd, dlo, dhi], "wins": wins,
-                        "class_difference": dict(zip(class_names, per_class)), "seeds": point_seeds})
-    rows.append(f"probe_map (mean of AP@1m and AP@2m over classes), mean ± sd over seeds {list(seeds)} (those a point "
-                "has, as its wins count); difference = "
-                "pre-trained - random paired by seed, 95 % t-interval; wins = seeds where pre-trained is higher; "
-                "d CLASS = mean paired difference of that class's (AP@1m + AP@2m) / 2")
+                        "difference": [dm, dsd, dlo, dhi], "wins": wins, "metric": metric,
+                        "encoder_lr": list(rates), "class_difference": dict(zip(class_names, per_class)),
+                        "seeds": point_seeds})
+        if all("loss_last" in a_[s] for a_ in (pre, rnd) for s in point_seeds):
+            summary[-1]["loss_last"] = [_nanmean([a_[s]["loss_last"] for s in point_seeds]) for a_ in (pre, rnd)]
+    rows.append(f"{METRICS[metric]}, mean ± sd over seeds {list(seeds)} (those a point has, as its wins count); "
+                "difference = pre-trained - random paired by seed, 95 % t-interval; wins = seeds where pre-trained "
+                f"is higher; d CLASS = mean paired difference of that class's score; encoder lr pre-trained "
+                f"{_fmt_rate(rates[0])}, random {_fmt_rate(rates[1])}")
     return "\n".join(rows), summary
+
+
+def rate_grid(records, points, metric):
+    """{init: {rate: (mean over points of the mean over seeds, [per-point means])}} of a validation grid."""
+    out = {}
+    for init in ("pretrained", "random"):
+        for rate in sorted({rate_of(r) for r in records if r["init"] == init}, key=lambda v: -1 if v is None else v):
+            per_point = [_nanmean([r[metric] for r in arm(records, init, n, rate).values()]) for n in points]
+            out.setdefault(init, {})[rate] = (_nanmean(per_point), per_point)
+    return out
+
+
+def choose_rates(grid):
+    """Per init the encoder lr with the highest validation score (mean over points); ties go to the lower lr."""
+    return {init: max(sorted(rates, key=lambda v: -1 if v is None else v), key=lambda v: rates[v][0])
+            for init, rates in grid.items()}
+
+
+def grid_table(grid, points, metric):
+    lines = [f"validation: {METRICS[metric]} per encoder lr (mean over seeds at each number of labelled frames)",
+             f"{'init':<11s}  {'encoder lr':>15s}  " + "  ".join(f"{f'n={n}':>7s}" for n in points)
+             + f"  {'mean':>7s}"]
+    chosen = choose_rates(grid)
+    for init, rates in grid.items():
+        for rate, (mean, per_point) in rates.items():
+            mark = "  <- chosen" if chosen[init] == rate else ""
+            lines.append(f"{init:<11s}  {_fmt_rate(rate):>15s}  " + "  ".join(f"{v:>7.3f}" for v in per_point)
+                         + f"  {mean:>7.3f}{mark}")
+    return "\n".join(lines), chosen
+
+
+def sweep_report(records, seeds, class_names, best=None):
+    """The sweep's tables, each metric: one pairing when each init ran at one encoder lr; with several (a
+    validation grid) the grid, the choice and the pairings "same rate" (both at the pre-trained init's choice) and
+    "each at its best"; with `best` ({init: rate}, the validation's choice given to a test run) those two
+    pairings at the given rates. Returns (text, summary {metric: {pairing: rows}}, the choice or None)."""
+    points = sorted({r["point"] for r in records}, key=lambda v: -1 if v is None else v)
+    metrics = metrics_of(records) or ["probe_map"]
+    several = any(len({rate_of(r) for r in records if r["init"] == i}) > 1 for i in ("pretrained", "random"))
+    texts, summary, chosen = [], {}, None
+    if several and best is None:
+        grid_text, chosen = grid_table(rate_grid(records, points, metrics[0]), points, metrics[0])
+        texts.append(grid_text)
+        best = chosen
+        texts.append("chosen on these frames (pass to the test run): --best_encoder_lr "
+                     + ",".join(f"{init}={rate:g}" for init, rate in chosen.items() if rate is not None))
+    pairings = ({"same rate": (best["pretrained"], best["pretrained"]),
+                 "each at its best": (best["pretrained"], best["random"])} if best else {"": None})
+    for metric in metrics:
+        for name, rates in pairings.items():
+            if name == "each at its best" and rates[0] == rates[1]:
+                continue
+            table, rows = sweep_table(records, points, seeds, class_names, metric, rates)
+            texts.append((f"[{name}] " if name else "") + f"{metric}:\n{table}")
+            summary.setdefault(metric, {})[name or "paired"] = rows
+    return "\n\n".join(texts), summary, chosen
 
 
 def _frames_axis(axis, frames, ylabel, title):
@@ -207,47 +315,83 @@ def plot_sweep(summary, path, title):
     plt.close(fig)
 
 
+def sweep_arms(opts, ckpt):
+    """The (init, checkpoint, encoder lr) of every run per point and seed: with opts.best_encoder_lr (the
+    validation's choice) the pre-trained init at its rate and random init at both rates; else every init at
+    every rate of opts.encoder_lr."""
+    inits = [(init, path) for init, path in (("pretrained", ckpt), ("random", None))
+             if init in getattr(opts, "inits", "pretrained,random").split(",")]
+    best = getattr(opts, "best_encoder_lr", None)
+    if best:
+        wanted = {"pretrained": [best["pretrained"]], "random": list(dict.fromkeys([best["pretrained"],
+                                                                                    best["random"]]))}
+        return [(init, path, rate) for init, path in inits for rate in wanted[init]]
+    return [(init, path, rate) for init, path in inits for rate in opts.encoder_lr]
+
+
 def run_sweep(cfg, data_path, ckpt, opts, seeds):
     points = parse_frames(opts.train_frames)
     setup = FinetuneSetup(cfg, data_path, opts, points)
     first = next(iter(setup.setups.values()))
     drawn = "drawn per seed" if setup.draw else "spread evenly"
+    arms = sweep_arms(opts, ckpt)
     log(f"fine-tune sweep: labelled frames from {first.data_cfg.DATA_PATH} ({points} {drawn}, of "
         f"{len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
         f"{setup.grid.height} x {setup.grid.width}; {opts.steps} steps of {opts.batch_size} frames, head lr {opts.lr}, "
-        f"encoder lr {opts.encoder_lr}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
-    inits = [(init, path) for init, path in (("pretrained", ckpt), ("random", None))
-             if init in getattr(opts, "inits", "pretrained,random").split(",")]
+        f"encoder lr {sorted({a[2] for a in arms})}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
     records = []
     start = time.time()
     for n in points:
         for seed in seeds:
-            for init, path in inits:
-                r = _record(setup.run(n, seed, ckpt=path), init)
-                r["point"] = n
+            for init, path, rate in arms:
+                r = _record(setup.run(n, seed, ckpt=path, encoder_lr=rate), init)
+                r.update(point=n, encoder_lr=rate)
                 records.append(r)
-                log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} probe_map {r['probe_map']:.4f} "
-                    f"(loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, {r['seconds']:.0f} s)")
-    if len(inits) == 2:
-        table, summary = sweep_table(records, points, seeds, setup.class_names)
+                box = f"box_map {r['box_map']:.4f} " if "box_map" in r else ""
+                log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} encoder lr {rate:g} {box}"
+                    f"probe_map {r['probe_map']:.4f} (loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, "
+                    f"{r['seconds']:.0f} s)")
+    summary = None
+    if {a[0] for a in arms} == {"pretrained", "random"}:
+        table, summary, _ = sweep_report(records, seeds, setup.class_names, getattr(opts, "best_encoder_lr", None))
         log("")
         log(table)
     else:
-        summary = None
-        log(f"{inits[0][0]} init only: join this file with the other init's by --report for the paired table")
+        log(f"{arms[0][0]} init only: join this file with the other init's by --report for the paired table")
     seconds = time.time() - start
     log(f"time: {seconds:.0f} s for {len(records)} fine-tuning runs")
     payload = {"kind": "finetune_sweep", "ckpt": ckpt, "seeds": seeds, "held_out_frames": setup.val_ids,
-               "args": vars(opts), "summary": summary, "runs": records, "seconds": seconds}
+               "provenance": sweep_provenance(setup, data_path, ckpt, opts), "args": vars(opts),
+               "summary": summary, "runs": records, "seconds": seconds}
     if opts.json:
-        Path(opts.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+        write_json(opts.json, payload)
         log(f"wrote {opts.json}")
     if opts.plot and summary:
-        plot_sweep(summary, opts.plot, f"{len(seeds)} seeds per point; {len(setup.val_samples)} held-out frames; "
-                                       f"{opts.steps} steps per run; checkpoint {Path(ckpt).name}")
+        metric = next(iter(summary))
+        rows = next(iter(summary[metric].values()))
+        plot_sweep(rows, opts.plot, f"{metric}; {len(seeds)} seeds per point; {len(setup.val_samples)} held-out "
+                                    f"frames; {opts.steps} steps per run; checkpoint {Path(ckpt).name}")
         log(f"wrote {opts.plot}")
     return payload
+
+
+def sweep_provenance(setup, data_path, ckpt, opts):
+    """What a joined table must share: the checkpoint's SHA-256, the labelled and held-out data paths and digests
+    of their frame lists."""
+    first = next(iter(setup.setups.values()))
+    labelled = [first.train.frame_id(k) for k in range(len(first.train))]
+    return {"ckpt_sha256": file_sha256(ckpt) if ckpt else None, "labelled_data": str(Path(data_path).resolve()),
+            "held_out_data": str(Path(opts.val_data or data_path).resolve()),
+            "labelled_frames_digest": list_digest(labelled), "held_out_frames_digest": list_digest(setup.val_ids)}
+
+
+def write_json(path, payload):
+    """The JSON file written whole or not at all (a temp file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    tmp.replace(path)
 
 
 # ----------------------------------------------------------------------------- ablations
@@ -336,7 +480,6 @@ def run_ablations(base_cfg, data_path, variants, opts, seeds, load_cfg):
                "held_out_frames": setups["random"].val_ids, "args": vars(opts), "summary": summary,
                "runs": records, "seconds": seconds}
     if opts.json:
-        Path(opts.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(opts.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
+        write_json(opts.json, payload)
         log(f"wrote {opts.json}")
     return payload
