@@ -297,3 +297,23 @@ def test_the_grid_runs_every_init_at_every_rate_and_a_test_run_the_chosen_ones(t
     assert sorted(seen) == [1e-4, 1e-4, 1e-3]
     assert set(payload["summary"]["box_map"]) == {"same rate", "each at its best"}
     assert len(payload["provenance"]["ckpt_sha256"]) == 64
+
+
+def test_scoring_mid_run_leaves_the_run_as_it_was(tiny_scenes, one_thread):  # noqa: F811
+    """--eval_every scores the held-out frames during training: the losses, the final weights and score are those
+    of the same run without it, and the curve ends at the final score."""
+    setup = _setup(tiny_scenes)
+    inner = setup.setups[2]
+    results, weights = [], []
+    for every in (0, 1):
+        modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+        results.append(finetune.finetune_once(modules, setup.train_samples[2], inner.train_targets,
+                                              setup.val_samples, inner.val_truths, inner.grid, inner.class_names,
+                                              0, _ft_opts(steps=3, eval_every=every)))
+        weights.append(torch.nn.ModuleList(modules).state_dict())
+    plain, scored = results
+    assert plain["losses"] == scored["losses"]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert [c["step"] for c in scored["curve"]] == [1, 2, 3] and [c["step"] for c in plain["curve"]] == [3]
+    assert scored["curve"][-1]["box_map"] == plain["box_map"] == scored["box_map"]
+    assert scored["probe_map"] == plain["probe_map"]

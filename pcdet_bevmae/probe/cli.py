@@ -49,6 +49,13 @@ def build_parser():
     parser.add_argument("--diagnose", action="store_true",
                         help="with --ckpt: BatchNorm statistics of masked and unmasked labelled frames against the "
                              "checkpoint's, and the feature scale per class (pcdet_bevmae/probe/diagnose.py)")
+    add_finetune_arguments(parser)
+    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
+                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
+    return parser
+
+
+def add_finetune_arguments(parser):
     tune = parser.add_argument_group("fine-tuning (--finetune; see pcdet_bevmae/probe/finetune.py)")
     tune.add_argument("--finetune", action="store_true",
                       help="train the encoder with the head (default: frozen encoder, cached features)")
@@ -67,6 +74,9 @@ def build_parser():
                       help="the encoder lrs a validation grid chose per init (its --report prints this): the "
                            "pre-trained init runs at its rate, random init at both, for the 'same rate' and "
                            "'each at its best' tables; overrides --encoder_lr")
+    tune.add_argument("--eval_every", type=int, default=0, metavar="K",
+                      help="also score the held-out frames every K steps (the run's 'curve' in --json: does the "
+                           "score still rise?); the training itself is unchanged")
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
     tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
     tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")
@@ -76,9 +86,6 @@ def build_parser():
     tune.add_argument("--variant", nargs=3, action="append", default=None, metavar=("NAME", "CFG", "CKPT"),
                       help="ablations: a pre-training variant (its config and checkpoint), repeated; compared "
                            "with each other and with random init at one --train_frames value")
-    parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
-                        help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
-    return parser
 
 
 def load_cfg(args):
@@ -198,8 +205,8 @@ def diagnose_main(args, cfg):
 def finetune_main(args, cfg, seeds):
     from .study import run_ablations, run_sweep
 
-    if args.steps < 1 or args.warmup_steps < 0:
-        raise SystemExit("--steps must be positive and --warmup_steps not negative")
+    if args.steps < 1 or args.warmup_steps < 0 or args.eval_every < 0:
+        raise SystemExit("--steps must be positive, --warmup_steps and --eval_every not negative")
     try:
         args.encoder_lr = parse_rates(args.encoder_lr, args.lr)
         args.best_encoder_lr = parse_best_rates(args.best_encoder_lr)

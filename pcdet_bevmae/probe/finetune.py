@@ -189,6 +189,15 @@ def param_groups(net, lr, encoder_lr):
              "name": "encoder"}]
 
 
+def score_held_out(net, train_samples, val_samples, val_truths, grid, class_names, opts):
+    """BatchNorm re-estimated on the labelled frames, then the held-out frames scored (eval mode after). Running
+    statistics are not used in train mode, so scoring mid-run leaves the training trajectory as it was."""
+    recalibrate_bn(net, train_samples, opts.batch_size)
+    net.eval()
+    val_feats = encode_all(net, val_samples, opts.batch_size)
+    return evaluate(predict(net.head, val_feats, grid, top_k=opts.top_k), val_truths, class_names, THRESHOLDS)
+
+
 def finetune_once(modules, train_samples, train_targets, val_samples, val_truths, grid, class_names, seed, opts,
                   ensure_grid=None):
     """One fine-tuning run; returns the evaluation dict (ap, mean, probe_map) plus losses and timings."""
@@ -211,7 +220,7 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     optimizer = torch.optim.Adam(groups)
     base = [g["lr"] for g in optimizer.param_groups]
     order = batch_order(len(train_samples), opts.batch_size, opts.steps, seed)
-    losses = []
+    losses, curve = [], []
     net.train()
     for step, idx in enumerate(order):
         warm = step < opts.warmup_steps
@@ -231,11 +240,15 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)
         optimizer.step()
         losses.append(float(loss.item()))
-    recalibrate_bn(net, train_samples, opts.batch_size)
-    net.eval()
+        every = getattr(opts, "eval_every", 0) or 0
+        if every and (step + 1) % every == 0 and step + 1 < len(order):
+            scored = score_held_out(net, train_samples, val_samples, val_truths, grid, class_names, opts)
+            curve.append({"step": step + 1, **{k: scored.get(k) for k in ("box_map", "probe_map")}})
+            net.train()
     train_seconds = time.time() - start
-    val_feats = encode_all(net, val_samples, opts.batch_size)
-    result = evaluate(predict(net.head, val_feats, grid, top_k=opts.top_k), val_truths, class_names, THRESHOLDS)
+    result = score_held_out(net, train_samples, val_samples, val_truths, grid, class_names, opts)
+    curve.append({"step": len(order), **{k: result.get(k) for k in ("box_map", "probe_map")}})
+    result["curve"] = curve
     n = max(1, min(5, len(losses) // 5))
     result["loss_first"] = float(np.mean(losses[:n]))
     result["loss_last"] = float(np.mean(losses[-n:]))

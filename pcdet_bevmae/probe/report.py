@@ -4,7 +4,8 @@ import json
 from pathlib import Path
 
 from .features import ProbeError
-from .study import ablation_table, sweep_report, write_json
+from .study import ablation_table, write_json
+from .sweep_tables import sweep_report
 
 # Provenance entries that every joined file must share (files written before they existed have none).
 SHARED_PROVENANCE = ("ckpt_sha256", "held_out_data", "held_out_frames_digest", "labelled_data")
