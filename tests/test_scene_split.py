@@ -281,14 +281,16 @@ def test_real_scene_parts_share_no_instance(tmp_path):
     tables = tmp_path / "nuscenes_0916" / VERSION / VERSION
     instance_of = {a["token"]: a["instance_token"]
                    for a in json.loads((tables / "sample_annotation.json").read_text())}
-    split = json.loads((tmp_path / "real0916" / "split.json").read_text())
-    assert [p["num_frames"] for p in split["parts"].values()] == [14, 11, 12]
+    split = json.loads((tmp_path / "real0916_test" / "split.json").read_text())
+    assert [p["num_frames"] for p in split["parts"].values()] == [14, 12]
     seen = set()
     for name, part in split["parts"].items():
-        infos = read_part(tmp_path / "real0916", name)
+        infos = read_part(tmp_path / "real0916_test", name)
         mine = {instance_of[t] for info in infos for t in info["gt_boxes_token"]}
         assert not mine & seen
         seen |= mine
         for info in infos:
-            path = tmp_path / "real0916" / name / VERSION / info["lidar_path"]
+            path = tmp_path / "real0916_test" / name / VERSION / info["lidar_path"]
             assert np.fromfile(path, dtype=np.float32).size % 5 == 0
+    validation = json.loads((tmp_path / "real0916_val" / "split.json").read_text())
+    assert [p["num_frames"] for p in validation["parts"].values()] == [11]

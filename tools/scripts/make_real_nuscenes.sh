@@ -8,9 +8,12 @@
 #                   four the devkit needs (log, attribute, visibility, map), v1.0-mini/samples links the shared
 #                   scans, v1.0-mini/maps/placeholder.png is the (empty) map file the devkit checks for, and
 #                   v1.0-mini/nuscenes_infos_1sweeps_all.pkl holds the 41 one-sweep infos;
-#   real0916/       the parts pretrain=0-13, validation=16-26, test=29-40 (tools/split_scene.py), each a DATA_PATH.
+#   real0916_test/  labelled (frames 0-13) and test (29-40) with every object of the labelled frames removed
+#                   (tools/split_scene.py), each a DATA_PATH;
+#   real0916_val/   validation (16-26), as recorded: it shares objects with the labelled frames (the scene is a car
+#                   park; see docs/transfer_study.md) and only chooses.
 # Nothing is copied from ROOT_SHARED (links only). PYTHON picks the interpreter (default: the repository's
-# .venv/bin/python, else python3); PARTS overrides the parts ("--part NAME=A-B ...").
+# .venv/bin/python, else python3).
 set -euo pipefail
 if [ $# -ne 2 ]; then
     echo "usage: $0 ROOT_SHARED OUT" >&2
@@ -29,7 +32,6 @@ OUT=$(cd "$2" && pwd)
 if [ -z "${PYTHON:-}" ]; then
     if [ -x "$REPO/.venv/bin/python" ]; then PYTHON=$REPO/.venv/bin/python; else PYTHON=python3; fi
 fi
-PARTS=${PARTS:---part pretrain=0-13 --part validation=16-26 --part test=29-40}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
 ROOT=$OUT/nuscenes_0916/v1.0-mini
@@ -66,6 +68,7 @@ for name, records in missing.items():
 PY
 "$PYTHON" "$REPO/tools/create_infos.py" nuscenes --root "$OUT/nuscenes_0916" --version v1.0-mini --max_sweeps 1 \
     --split all --quiet
-# shellcheck disable=SC2086
-"$PYTHON" "$REPO/tools/split_scene.py" --data "$OUT/nuscenes_0916" --version v1.0-mini --out "$OUT/real0916" \
-    --force $PARTS
+"$PYTHON" "$REPO/tools/split_scene.py" --data "$OUT/nuscenes_0916" --version v1.0-mini --out "$OUT/real0916_test" \
+    --force --part labelled=0-13 --part test=29-40
+"$PYTHON" "$REPO/tools/split_scene.py" --data "$OUT/nuscenes_0916" --version v1.0-mini --out "$OUT/real0916_val" \
+    --force --part validation=16-26
