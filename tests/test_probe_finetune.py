@@ -13,7 +13,7 @@ from conftest import REPO
 from easydict import EasyDict
 from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401  (fixture)
 
-from pcdet_bevmae.probe import finetune, study
+from pcdet_bevmae.probe import finetune, study, sweep_tables
 
 DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
 
@@ -251,7 +251,7 @@ def test_parse_frames():
         study.parse_frames("2,x")
     with pytest.raises(Exception):
         study.parse_frames("0")
-    assert np.isnan(study.class_map({"ap": {"Cyclist": {"1.0": float("nan"), "2.0": 0.5}}}, "Cyclist"))
+    assert np.isnan(sweep_tables.class_map({"ap": {"Cyclist": {"1.0": float("nan"), "2.0": 0.5}}}, "Cyclist"))
 
 
 def test_parse_encoder_rates():

@@ -161,12 +161,11 @@ def run_sweep(cfg, data_path, ckpt, opts, seeds):
                 log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} encoder lr {rate:g} {box}"
                     f"probe_map {r['probe_map']:.4f} (loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, "
                     f"{r['seconds']:.0f} s)")
-    summary = None
-    if {a[0] for a in arms} == {"pretrained", "random"}:
-        table, summary, _ = sweep_report(records, seeds, setup.class_names, getattr(opts, "best_encoder_lr", None))
-        log("")
-        log(table)
-    else:
+    table, summary, _ = sweep_report(records, seeds, setup.class_names, getattr(opts, "best_encoder_lr", None))
+    log("")
+    log(table)
+    if {a[0] for a in arms} != {"pretrained", "random"}:
+        summary = None
         log(f"{arms[0][0]} init only: join this file with the other init's by --report for the paired table")
     seconds = time.time() - start
     log(f"time: {seconds:.0f} s for {len(records)} fine-tuning runs")

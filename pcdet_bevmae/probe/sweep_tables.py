@@ -115,7 +115,7 @@ def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=N
 def rate_grid(records, points, metric):
     """{init: {rate: (mean over points of the mean over seeds, [per-point means])}} of a validation grid."""
     out = {}
-    for init in ("pretrained", "random"):
+    for init in sorted({r["init"] for r in records}, key=("pretrained", "random").index):
         for rate in sorted({rate_of(r) for r in records if r["init"] == init}, key=lambda v: -1 if v is None else v):
             per_point = [_nanmean([r[metric] for r in arm(records, init, n, rate).values()]) for n in points]
             out.setdefault(init, {})[rate] = (_nanmean(per_point), per_point)
@@ -128,14 +128,14 @@ def choose_rates(grid):
             for init, rates in grid.items()}
 
 
-def grid_table(grid, points, metric):
-    lines = [f"validation: {METRICS[metric]} per encoder lr (mean over seeds at each number of labelled frames)",
+def grid_table(grid, points, metric, choose=True):
+    lines = [f"{METRICS[metric]} per encoder lr (mean over seeds at each number of labelled frames)",
              f"{'init':<11s}  {'encoder lr':>15s}  " + "  ".join(f"{f'n={n}':>7s}" for n in points)
              + f"  {'mean':>7s}"]
-    chosen = choose_rates(grid)
+    chosen = choose_rates(grid) if choose else {}
     for init, rates in grid.items():
         for rate, (mean, per_point) in rates.items():
-            mark = "  <- chosen" if chosen[init] == rate else ""
+            mark = "  <- chosen" if init in chosen and chosen[init] == rate else ""
             lines.append(f"{init:<11s}  {_fmt_rate(rate):>15s}  " + "  ".join(f"{v:>7.3f}" for v in per_point)
                          + f"  {mean:>7.3f}{mark}")
     return "\n".join(lines), chosen
@@ -148,6 +148,9 @@ def sweep_report(records, seeds, class_names, best=None):
     pairings at the given rates. Returns (text, summary {metric: {pairing: rows}}, the choice or None)."""
     points = sorted({r["point"] for r in records}, key=lambda v: -1 if v is None else v)
     metrics = metrics_of(records) or ["probe_map"]
+    if {r["init"] for r in records} != {"pretrained", "random"}:  # one init's runs: its scores, nothing paired
+        texts = [grid_table(rate_grid(records, points, m), points, m, choose=False)[0] for m in metrics]
+        return "\n\n".join(texts), {}, None
     several = any(len({rate_of(r) for r in records if r["init"] == i}) > 1 for i in ("pretrained", "random"))
     texts, summary, chosen = [], {}, None
     if several and best is None:
