@@ -34,6 +34,11 @@ Data (DATA_CONFIG, every dataset):
     SEED: 0                       base seed of the per-sample random streams when the dataset is built outside
                                   tools/train.py (which sets it from --seed)
     DROP_REPEATED_SWEEPS: False   NuScenesDataset: drop the repeated sweeps of a scene's first frames
+    FOV_POINTS_ONLY: True         KittiDataset (OpenPCDet's key): keep the points inside camera 2's image
+    IMAGE_SHAPE: [375, 1242]      KittiDataset: (height, width) of camera 2's image for frames without image_2/<id>.png
+                                  or an info giving it
+    READ_LABELS: False            KittiDataset: each info gets `annos` (name, gt_boxes_lidar, num_points_in_gt) from
+                                  label_2 + calib; reads every scan once at the start (the probe's labels)
     SOURCES[i].WEIGHT: 1.0        CombinedDataset: a source's share of each epoch, relative to the others
 
 Fine-tuning (the detector config's MODEL):
@@ -106,6 +111,7 @@ PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}
 
 FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
 DATA_DEFAULTS = {"MAX_BAD_SAMPLE_FRACTION": 0.1, "SEED": 0, "DROP_REPEATED_SWEEPS": False}
+KITTI_DEFAULTS = {"FOV_POINTS_ONLY": True, "IMAGE_SHAPE": [375, 1242], "READ_LABELS": False}
 SOURCE_DEFAULTS = {"WEIGHT": 1.0}
 DETECTOR_DEFAULTS = {"PRETRAINED_STRICT": True}
 COLUMNS_DATASETS = ("FolderDataset",)

@@ -259,10 +259,12 @@ def test_parse_encoder_rates():
 
     assert parse_rates(None, 0.002) == [0.0002] and parse_rates("2e-4,6.7e-4,2e-3", 1.0) == [2e-4, 6.7e-4, 2e-3]
     assert parse_best_rates("pretrained=2e-4,random=2e-3") == {"pretrained": 2e-4, "random": 2e-3}
+    assert parse_best_rates("pretrained=2e-4,random=2e-3,random_steps=144")["random_steps"] == 144
     for bad in ("x", "0,1e-3", "-1"):
         with pytest.raises(ValueError, match="--encoder_lr"):
             parse_rates(bad, 1.0)
-    for bad in ("pretrained=1e-3", "pretrained=1e-3,random=x", "pretrained=1e-3,random=0"):
+    for bad in ("pretrained=1e-3", "pretrained=1e-3,random=x", "pretrained=1e-3,random=0",
+                "pretrained=1e-3,random=1e-3,random_steps=0.5"):
         with pytest.raises(ValueError, match="--best_encoder_lr"):
             parse_best_rates(bad)
 
@@ -280,7 +282,7 @@ def test_the_grid_runs_every_init_at_every_rate_and_a_test_run_the_chosen_ones(t
     real = study.finetune_once
 
     def spy(modules, *args, **kw):
-        seen.append(args[7].encoder_lr)                             # opts, as the optimizer gets it
+        seen.append((args[7].encoder_lr, args[7].steps))            # opts, as the optimizer gets them
         return real(modules, *args, **kw)
     monkeypatch.setattr(study, "finetune_once", spy)
     common = ["--cfg_file", DEMO_CFG, "--data", str(tiny_scenes), "--finetune", "--seeds", "1", "--steps", "1",
@@ -289,12 +291,13 @@ def test_the_grid_runs_every_init_at_every_rate_and_a_test_run_the_chosen_ones(t
     payload = cli.main(common + ["--encoder_lr", "1e-4,1e-3"] + tail)
     assert sorted((r["init"], r["encoder_lr"]) for r in payload["runs"]) == [
         ("pretrained", 1e-4), ("pretrained", 1e-3), ("random", 1e-4), ("random", 1e-3)]
-    assert sorted(seen) == [1e-4, 1e-4, 1e-3, 1e-3]
+    assert sorted(seen) == [(1e-4, 1), (1e-4, 1), (1e-3, 1), (1e-3, 1)]
     seen.clear()
-    payload = cli.main(common + ["--best_encoder_lr", "pretrained=1e-4,random=1e-3"] + tail)
-    assert sorted((r["init"], r["encoder_lr"]) for r in payload["runs"]) == [
-        ("pretrained", 1e-4), ("random", 1e-4), ("random", 1e-3)]
-    assert sorted(seen) == [1e-4, 1e-4, 1e-3]
+    payload = cli.main(common + ["--best_encoder_lr", "pretrained=1e-4,random=1e-3,random_steps=2"] + tail)
+    assert sorted((r["init"], r["encoder_lr"], r["steps"]) for r in payload["runs"]) == [
+        ("pretrained", 1e-4, 1), ("random", 1e-4, 1), ("random", 1e-3, 2)]
+    assert sorted(seen) == [(1e-4, 1), (1e-4, 1), (1e-3, 2)]
+    assert payload["summary"]["box_map"]["each at its best"][0]["steps"] == [1, 2]
     assert set(payload["summary"]["box_map"]) == {"same rate", "each at its best"}
     assert len(payload["provenance"]["ckpt_sha256"]) == 64
 

@@ -168,3 +168,9 @@ def test_files_of_another_checkpoint_or_other_data_are_not_joined(tmp_path, key)
     report_runs([a, grid_file(tmp_path / "c.json", VALIDATION, seeds=(3, 4, 5), provenance=base)])
     with pytest.raises(ProbeError, match=key):
         report_runs([a, b])
+
+
+def test_one_init_alone_prints_its_scores_per_rate_and_pairs_nothing(tmp_path):
+    arms = {("random", 1e-3): [0.45, 0.5, 0.5], ("random", 2e-3): [0.3, 0.3, 0.6]}
+    table, merged = report_runs([grid_file(tmp_path / "r.json", arms)])
+    assert "0.483" in table and "0.400" in table and "chosen" not in table and merged["summary"] == {}

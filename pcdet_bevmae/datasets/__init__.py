@@ -10,6 +10,7 @@ from ..config import ConfigError
 from .dataset import BadSampleError, PretrainDataset, collate_batch
 from .combined import CombinedDataset
 from .folder import FolderDataset
+from .kitti import KittiDataset
 from .nuscenes import NuScenesDataset
 from .registry import READERS, resolve_data_path
 from .waymo import WaymoDataset

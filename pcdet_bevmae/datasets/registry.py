@@ -2,12 +2,14 @@
 from pathlib import Path
 
 from .folder import FolderDataset
+from .kitti import KittiDataset
 from .nuscenes import NuScenesDataset
 from .waymo import WaymoDataset
 
 # name -> reader class: the per-format datasets, each a CombinedDataset source can name. The package's
 # `datasets.__all__` is a copy with CombinedDataset beside them.
-READERS = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset, "NuScenesDataset": NuScenesDataset}
+READERS = {"WaymoDataset": WaymoDataset, "FolderDataset": FolderDataset, "NuScenesDataset": NuScenesDataset,
+           "KittiDataset": KittiDataset}
 
 
 def resolve_data_path(data_path, root_dir=None):

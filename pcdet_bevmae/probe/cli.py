@@ -70,10 +70,11 @@ def add_finetune_arguments(parser):
     tune.add_argument("--encoder_lr", default=None,
                       help="encoder learning rate, or a comma-separated grid (every init runs at each rate; --report "
                            "then chooses per init on these held-out frames); default --lr / 10")
-    tune.add_argument("--best_encoder_lr", default=None, metavar="pretrained=LR,random=LR",
+    tune.add_argument("--best_encoder_lr", default=None, metavar="pretrained=LR,random=LR[,random_steps=N]",
                       help="the encoder lrs a validation grid chose per init (its --report prints this): the "
                            "pre-trained init runs at its rate, random init at both, for the 'same rate' and "
-                           "'each at its best' tables; overrides --encoder_lr")
+                           "'each at its best' tables; random_steps=N gives random init's own run at its rate N "
+                           "steps (a longer schedule chosen on validation); overrides --encoder_lr")
     tune.add_argument("--eval_every", type=int, default=0, metavar="K",
                       help="also score the held-out frames every K steps (the run's 'curve' in --json: does the "
                            "score still rise?); the training itself is unchanged")
@@ -245,7 +246,8 @@ def parse_rates(text, lr):
 
 
 def parse_best_rates(text):
-    """'pretrained=2e-4,random=2e-3' -> {'pretrained': 0.0002, 'random': 0.002}; None -> None."""
+    """'pretrained=2e-4,random=2e-3[,random_steps=144]' -> {'pretrained': 0.0002, 'random': 0.002
+    [, 'random_steps': 144]}; None -> None."""
     if text is None:
         return None
     out = {}
@@ -255,9 +257,13 @@ def parse_best_rates(text):
             out[init.strip()] = float(value)
         except ValueError:
             pass
-    if set(out) != {"pretrained", "random"} or min(out.values()) <= 0:
+    steps = out.pop("random_steps", None)
+    if set(out) != {"pretrained", "random"} or min(out.values()) <= 0 or (steps is not None and (
+            steps < 1 or steps != int(steps))):
         raise ValueError(f"--best_encoder_lr {text!r}: give pretrained=LR,random=LR (positive numbers), as a "
-                         "validation --report prints it")
+                         "validation --report prints it, and optionally random_steps=N (random init's own schedule)")
+    if steps is not None:
+        out["random_steps"] = int(steps)
     return out
 
 

@@ -40,11 +40,8 @@ def report_runs(paths, out_json=None):
     records = _unique_runs(r for p in payloads for r in p["runs"])
     seeds = sorted({r["seed"] for r in records})
     if kinds == {"finetune_sweep"}:
-        best = {json.dumps(p["args"].get("best_encoder_lr"), sort_keys=True) for p in payloads}
-        if len(best) != 1:
-            raise ProbeError(f"--report: the files were run with different --best_encoder_lr: {sorted(best)}")
         class_names = list(records[0]["ap"])
-        table, summary, _ = sweep_report(records, seeds, class_names, json.loads(best.pop()))
+        table, summary, _ = sweep_report(records, seeds, class_names, joined_choice(payloads))
     else:
         variants = list(dict.fromkeys(v[0] for p in payloads for v in p["variants"]))
         if any(len({r["seed"] for r in records if r["variant"] == name}) != len(seeds)
@@ -55,6 +52,19 @@ def report_runs(paths, out_json=None):
     if out_json:
         write_json(out_json, merged)
     return table, merged
+
+
+def joined_choice(payloads):
+    """The --best_encoder_lr of the files: the same in every file with random-init runs, and the same pre-trained
+    rate in all (a file of pre-trained runs alone may be run before random init's schedule is chosen)."""
+    choices = [p["args"].get("best_encoder_lr") for p in payloads]
+    with_random = {json.dumps(c, sort_keys=True) for c, p in zip(choices, payloads)
+                   if any(r["init"] == "random" for r in p["runs"])}
+    pretrained = {json.dumps(c and c["pretrained"]) for c in choices}
+    if len(with_random) > 1 or len(pretrained) > 1:
+        raise ProbeError(f"--report: the files were run with different --best_encoder_lr: "
+                         f"{sorted(json.dumps(c, sort_keys=True) for c in choices)}")
+    return json.loads(with_random.pop()) if with_random else choices[0]
 
 
 def check_provenance(paths, payloads):

@@ -92,7 +92,7 @@ class FinetuneSetup:
             return setup.grid, [setup.train_targets[i] for i in idx], setup.val_truths
         return check
 
-    def run(self, n, seed, ckpt=None, encoder_lr=None):
+    def run(self, n, seed, ckpt=None, encoder_lr=None, steps=None):
         setup, idx = self.frames(n, seed)
         samples = self.train_samples[None if self.draw else n].subset(idx)
         modules = build_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
@@ -103,6 +103,7 @@ class FinetuneSetup:
                 raise ProbeError(f"--encoder_lr {rate}: the ablations run at one encoder lr")
             rate = rate[0]
         opts.encoder_lr = rate
+        opts.steps = steps or self.opts.steps
         result = finetune_once(modules, samples, [setup.train_targets[i] for i in idx], self.val_samples,
                                setup.val_truths, setup.grid, self.class_names, seed, opts,
                                ensure_grid=self.ensure_grid(setup, idx))
@@ -126,17 +127,18 @@ def _record(result, init, label=None):
 
 
 def sweep_arms(opts, ckpt):
-    """The (init, checkpoint, encoder lr) of every run per point and seed: with opts.best_encoder_lr (the
-    validation's choice) the pre-trained init at its rate and random init at both rates; else every init at
-    every rate of opts.encoder_lr."""
+    """The (init, checkpoint, encoder lr, steps) of every run per point and seed: with opts.best_encoder_lr (the
+    validation's choice) the pre-trained init at its rate and random init at that rate and at its own (with its
+    own steps when the choice names them); else every init at every rate of opts.encoder_lr."""
     inits = [(init, path) for init, path in (("pretrained", ckpt), ("random", None))
              if init in getattr(opts, "inits", "pretrained,random").split(",")]
     best = getattr(opts, "best_encoder_lr", None)
     if best:
-        wanted = {"pretrained": [best["pretrained"]], "random": list(dict.fromkeys([best["pretrained"],
-                                                                                    best["random"]]))}
-        return [(init, path, rate) for init, path in inits for rate in wanted[init]]
-    return [(init, path, rate) for init, path in inits for rate in opts.encoder_lr]
+        mine = (best["pretrained"], opts.steps)
+        wanted = {"pretrained": [mine], "random": list(dict.fromkeys(
+            [mine, (best["random"], best.get("random_steps") or opts.steps)]))}
+        return [(init, path, rate, steps) for init, path in inits for rate, steps in wanted[init]]
+    return [(init, path, rate, opts.steps) for init, path in inits for rate in opts.encoder_lr]
 
 
 def run_sweep(cfg, data_path, ckpt, opts, seeds):
@@ -153,12 +155,12 @@ def run_sweep(cfg, data_path, ckpt, opts, seeds):
     start = time.time()
     for n in points:
         for seed in seeds:
-            for init, path, rate in arms:
-                r = _record(setup.run(n, seed, ckpt=path, encoder_lr=rate), init)
-                r.update(point=n, encoder_lr=rate)
+            for init, path, rate, steps in arms:
+                r = _record(setup.run(n, seed, ckpt=path, encoder_lr=rate, steps=steps), init)
+                r.update(point=n, encoder_lr=rate, steps=steps)
                 records.append(r)
                 box = f"box_map {r['box_map']:.4f} " if "box_map" in r else ""
-                log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} encoder lr {rate:g} {box}"
+                log(f"  frames {r['train_frames']:>3d} seed {seed} {init:<10s} encoder lr {rate:g}, {steps} steps {box}"
                     f"probe_map {r['probe_map']:.4f} (loss {r['loss_first']:.2f} -> {r['loss_last']:.2f}, "
                     f"{r['seconds']:.0f} s)")
     table, summary, _ = sweep_report(records, seeds, setup.class_names, getattr(opts, "best_encoder_lr", None))

@@ -38,9 +38,13 @@ METRICS = {"box_map": "box AP (BEV rotated IoU 0.5 vehicles / 0.3 small classes,
            "probe_map": "centre-distance AP (mean of AP@1m and AP@2m over classes)"}
 
 
-def rate_of(record):
-    """The encoder lr of a run (None in files written before the lr grid)."""
-    return record.get("encoder_lr")
+def setting_of(record):
+    """(encoder lr, steps) of a run (None for what files written before the lr grid do not record)."""
+    return record.get("encoder_lr"), record.get("steps")
+
+
+def _order(setting):
+    return tuple(-1 if v is None else v for v in setting)
 
 
 def metrics_of(records):
@@ -55,19 +59,21 @@ def class_score(record, name, metric):
     return class_map(record, name)
 
 
-def _fmt_rate(rate):
-    return "lr/10 (default)" if rate is None else f"{rate:g}"
+def _fmt_rate(setting):
+    rate, steps = setting
+    text = "lr/10 (default)" if rate is None else f"{rate:g}"
+    return text if steps is None else f"{text}, {steps} steps"
 
 
-def arm(records, init, point, rate):
-    return {r["seed"]: r for r in records if r["init"] == init and r["point"] == point and rate_of(r) == rate}
+def arm(records, init, point, setting):
+    return {r["seed"]: r for r in records if r["init"] == init and r["point"] == point and setting_of(r) == setting}
 
 
 def single_rate(records, init):
-    rates = sorted({rate_of(r) for r in records if r["init"] == init}, key=lambda v: -1 if v is None else v)
-    if len(rates) != 1:
-        raise ProbeError(f"{init} runs at encoder lrs {rates}: name the ones to pair (--best_encoder_lr)")
-    return rates[0]
+    settings = sorted({setting_of(r) for r in records if r["init"] == init}, key=_order)
+    if len(settings) != 1:
+        raise ProbeError(f"{init} runs at (encoder lr, steps) {settings}: name the ones to pair (--best_encoder_lr)")
+    return settings[0]
 
 
 def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=None):
@@ -101,7 +107,7 @@ def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=N
                     f"{f'{wins}/{len(point_seeds)}':>5s}  " + "  ".join(f"{v:>+11.3f}" for v in per_class))
         summary.append({"train_frames": frames, "pretrained": [pm, psd, plo, phi], "random": [rm, rsd, rlo, rhi],
                         "difference": [dm, dsd, dlo, dhi], "wins": wins, "metric": metric,
-                        "encoder_lr": list(rates), "class_difference": dict(zip(class_names, per_class)),
+                        "encoder_lr": [v[0] for v in rates], "steps": [v[1] for v in rates], "class_difference": dict(zip(class_names, per_class)),
                         "seeds": point_seeds})
         if all("loss_last" in a_[s] for a_ in (pre, rnd) for s in point_seeds):
             summary[-1]["loss_last"] = [_nanmean([a_[s]["loss_last"] for s in point_seeds]) for a_ in (pre, rnd)]
@@ -116,7 +122,7 @@ def rate_grid(records, points, metric):
     """{init: {rate: (mean over points of the mean over seeds, [per-point means])}} of a validation grid."""
     out = {}
     for init in sorted({r["init"] for r in records}, key=("pretrained", "random").index):
-        for rate in sorted({rate_of(r) for r in records if r["init"] == init}, key=lambda v: -1 if v is None else v):
+        for rate in sorted({setting_of(r) for r in records if r["init"] == init}, key=_order):
             per_point = [_nanmean([r[metric] for r in arm(records, init, n, rate).values()]) for n in points]
             out.setdefault(init, {})[rate] = (_nanmean(per_point), per_point)
     return out
@@ -124,8 +130,7 @@ def rate_grid(records, points, metric):
 
 def choose_rates(grid):
     """Per init the encoder lr with the highest validation score (mean over points); ties go to the lower lr."""
-    return {init: max(sorted(rates, key=lambda v: -1 if v is None else v), key=lambda v: rates[v][0])
-            for init, rates in grid.items()}
+    return {init: max(sorted(rates, key=_order), key=lambda v: rates[v][0]) for init, rates in grid.items()}
 
 
 def grid_table(grid, points, metric, choose=True):
@@ -151,16 +156,22 @@ def sweep_report(records, seeds, class_names, best=None):
     if {r["init"] for r in records} != {"pretrained", "random"}:  # one init's runs: its scores, nothing paired
         texts = [grid_table(rate_grid(records, points, m), points, m, choose=False)[0] for m in metrics]
         return "\n\n".join(texts), {}, None
-    several = any(len({rate_of(r) for r in records if r["init"] == i}) > 1 for i in ("pretrained", "random"))
+    several = any(len({setting_of(r) for r in records if r["init"] == i}) > 1 for i in ("pretrained", "random"))
     texts, summary, chosen = [], {}, None
     if several and best is None:
         grid_text, chosen = grid_table(rate_grid(records, points, metrics[0]), points, metrics[0])
         texts.append(grid_text)
-        best = chosen
         texts.append("chosen on these frames (pass to the test run): --best_encoder_lr "
-                     + ",".join(f"{init}={rate:g}" for init, rate in chosen.items() if rate is not None))
-    pairings = ({"same rate": (best["pretrained"], best["pretrained"]),
-                 "each at its best": (best["pretrained"], best["random"])} if best else {"": None})
+                     + ",".join(f"{init}={setting[0]:g}" for init, setting in chosen.items() if setting[0] is not None))
+        pairings = {"same rate": (chosen["pretrained"], chosen["pretrained"]),
+                    "each at its best": (chosen["pretrained"], chosen["random"])}
+    elif best is not None:
+        steps = single_rate([r for r in records if r["init"] == "pretrained"], "pretrained")[1]
+        mine = (best["pretrained"], steps)
+        pairings = {"same rate": (mine, mine),
+                    "each at its best": (mine, (best["random"], best.get("random_steps") or steps))}
+    else:
+        pairings = {"": None}
     for metric in metrics:
         for name, rates in pairings.items():
             if name == "each at its best" and rates[0] == rates[1]:
