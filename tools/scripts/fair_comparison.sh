@@ -1,0 +1,97 @@
+#!/usr/bin/env bash
+# Pre-trained against random init, each at its best encoder lr, chosen on validation frames and then scored once on
+# test frames (docs/transfer_study.md, seventh round):
+#
+#   tools/scripts/fair_comparison.sh OUT
+#
+# Settings come from the environment (defaults: the generated scenes of `make probe-finetune-data`):
+#   CFG CKPT LABELLED VALIDATION TEST   the config, the pre-training checkpoint and the three DATA_PATHs
+#   STEPS (72) GRID (2e-4,6.7e-4,2e-3)  the schedule and the encoder lrs every init runs at on validation
+#   VAL_POINTS (8) VAL_SEEDS (2)        labelled frames and seeds of the validation grid
+#   TEST_POINTS (2,4,8) TEST_SEEDS (5)  the same on the test frames
+#   EXTRA                               more tools/probe.py arguments, last (e.g. --classes car, --set ...)
+# 1. Validation: each init at every lr of GRID (two processes), and --report chooses the lr per init.
+# 2. Random init at its lr for 2 x STEPS on validation: if its mean box_map is higher than at STEPS, its test runs
+#    ("each at its best") get 2 x STEPS. The pre-trained init's test runs start meanwhile.
+# 3. Test: pre-trained at its lr; random init at that lr ("same rate") and at its own ("each at its best"); the
+#    report joins the files. Every file lands in OUT (JSON runs, the reports as text).
+set -euo pipefail
+if [ $# -ne 1 ]; then
+    echo "usage: $0 OUT   (settings from the environment; see the header)" >&2
+    exit 2
+fi
+OUT=$1
+REPO=$(cd "$(dirname "$0")/../.." && pwd)
+PY=${PYTHON:-$REPO/.venv/bin/python}
+CFG=${CFG:-cfgs/demo/bevmae_demo.yaml}
+CKPT=${CKPT:-output/probe_finetune/pretrain/full/ckpt/checkpoint_epoch_8.pth}
+LABELLED=${LABELLED:-data/finetune/labelled}
+VALIDATION=${VALIDATION:-data/finetune/validation}
+TEST=${TEST:-data/finetune/test5}
+STEPS=${STEPS:-72}
+GRID=${GRID:-2e-4,6.7e-4,2e-3}
+VAL_POINTS=${VAL_POINTS:-8}
+VAL_SEEDS=${VAL_SEEDS:-2}
+TEST_POINTS=${TEST_POINTS:-2,4,8}
+TEST_SEEDS=${TEST_SEEDS:-5}
+EXTRA=${EXTRA:-}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+mkdir -p "$OUT"
+for f in "$CKPT" "$CFG"; do
+    [ -f "$f" ] || { echo "$0: $f not found" >&2; exit 2; }
+done
+
+# shellcheck disable=SC2086
+probe() { "$PY" "$REPO/tools/probe.py" --cfg_file "$CFG" --data "$LABELLED" --finetune --draw_frames \
+    --batch_size 2 --lr 0.002 --compare "$CKPT" "$@" $EXTRA; }
+
+echo "== 1. validation grid ($GRID), $VAL_POINTS labelled frames, $VAL_SEEDS seeds, $STEPS steps"
+for init in pretrained random; do
+    probe --val_data "$VALIDATION" --steps "$STEPS" --eval_every 24 --train_frames "$VAL_POINTS" --seed 0 \
+        --seeds "$VAL_SEEDS" --encoder_lr "$GRID" --inits $init --json "$OUT/val_$init.json" \
+        > "$OUT/val_$init.log" 2>&1 &
+done
+wait
+"$PY" "$REPO/tools/probe.py" --report "$OUT/val_pretrained.json" "$OUT/val_random.json" | tee "$OUT/val_report.txt"
+CHOICE=$(grep -o 'best_encoder_lr pretrained=[^ ]*' "$OUT/val_report.txt" | cut -d' ' -f2)
+RANDOM_LR=${CHOICE##*random=}
+LONG=$((2 * STEPS))
+
+echo "== 2. random init at $RANDOM_LR for $LONG steps on validation; pre-trained test runs meanwhile"
+probe --val_data "$VALIDATION" --steps "$LONG" --eval_every 24 --train_frames "$VAL_POINTS" --seed 0 \
+    --seeds "$VAL_SEEDS" --encoder_lr "$RANDOM_LR" --inits random --json "$OUT/val_random_long.json" \
+    > "$OUT/val_random_long.log" 2>&1 &
+LONG_PID=$!
+probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed 0 --seeds "$TEST_SEEDS" \
+    --best_encoder_lr "$CHOICE" --inits pretrained --json "$OUT/test_pretrained.json" \
+    > "$OUT/test_pretrained.log" 2>&1 &
+PRE=$!
+wait "$LONG_PID"
+"$PY" "$REPO/tools/probe.py" --report "$OUT/val_random_long.json" | tee "$OUT/val_random_long_report.txt"
+RANDOM_STEPS=$("$PY" - "$OUT/val_random.json" "$OUT/val_random_long.json" "$RANDOM_LR" "$STEPS" "$LONG" <<'PY'
+import json, sys
+import numpy as np
+short, long_, rate, steps, more = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+def mean(path):
+    return np.mean([r["box_map"] for r in json.load(open(path))["runs"] if abs(r["encoder_lr"] - rate) < 1e-12])
+a, b = mean(short), mean(long_)
+print(more if b > a else steps)
+print(f"random init at {rate:g}: box_map {a:.4f} after {steps} steps, {b:.4f} after {more}", file=sys.stderr)
+PY
+)
+CHOICE_TEST=$CHOICE
+[ "$RANDOM_STEPS" = "$STEPS" ] || CHOICE_TEST="$CHOICE,random_steps=$RANDOM_STEPS"
+echo "test choice: $CHOICE_TEST" | tee "$OUT/choice.txt"
+
+echo "== 3. random-init test runs ($CHOICE_TEST), two processes by seed"
+HALF=$(( (TEST_SEEDS + 1) / 2 ))
+probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed 0 --seeds "$HALF" \
+    --best_encoder_lr "$CHOICE_TEST" --inits random --json "$OUT/test_random_a.json" > "$OUT/test_random_a.log" 2>&1 &
+if [ "$TEST_SEEDS" -gt "$HALF" ]; then
+    wait "$PRE"
+    probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed "$HALF" \
+        --seeds $((TEST_SEEDS - HALF)) --best_encoder_lr "$CHOICE_TEST" --inits random \
+        --json "$OUT/test_random_b.json" > "$OUT/test_random_b.log" 2>&1 &
+fi
+wait
+"$PY" "$REPO/tools/probe.py" --report "$OUT"/test_pretrained.json "$OUT"/test_random_*.json | tee "$OUT/test_report.txt"
