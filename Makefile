@@ -71,7 +71,7 @@ OPENPCDET_SRC ?= ../shared/third_party/OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
-.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data clean
+.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real clean
 
 $(INSTALL_CHOICE):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
@@ -168,6 +168,32 @@ probe-finetune-data: $(VENV)/.installed-viz
 		--frames_per_sequence 1 --seed 7 --quiet
 	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test4 --num_frames $(FT_TEST_FRAMES) \
 		--frames_per_sequence 1 --seed 8 --quiet
+	$(PY) tools/make_demo_data.py --out $(FT_DATA)/test5 --num_frames $(FT_TEST_FRAMES) \
+		--frames_per_sequence 1 --seed 9 --quiet
+
+# The transfer study's seventh round (docs/transfer_study.md): each init at its best encoder lr, chosen on the
+# validation frames, box AP on one fresh test set; on generated scenes (probe-fair) and on real nuScenes scans
+# (probe-fair-real: REAL_NUSCENES is a folder holding scene-0916 of nuScenes v1.0-mini, samples/ and v1.0-mini/).
+REAL_NUSCENES ?= ../shared/data/nuscenes-mini-scene-0916
+REAL_RUN ?= output/real
+REAL_CFG ?= cfgs/real/bevmae_nuscenes_cpu.yaml
+REAL_EPOCHS ?= 72
+FAIR_RUN ?= output/fair
+
+probe-real-data: $(VENV)/.installed-test
+	PYTHON=$(PY) bash tools/scripts/make_real_nuscenes.sh $(REAL_NUSCENES) data
+
+probe-fair: probe-finetune-data
+	$(call ft_pretrain,full,$(DEMO_CFG))
+	PYTHON=$(PY) CKPT=$(call FT_CKPT,full) bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/generated
+
+probe-fair-real: probe-real-data
+	test -f $(REAL_RUN)/pretrain/ckpt/checkpoint_epoch_$(REAL_EPOCHS).pth || OMP_NUM_THREADS=1 $(PY) tools/train.py \
+		--cfg_file $(REAL_CFG) --output_dir $(REAL_RUN)/pretrain --epochs $(REAL_EPOCHS) --ckpt_save_interval 24 \
+		--workers 1 --fix_random_seed --no_progress
+	PYTHON=$(PY) CFG=$(REAL_CFG) CKPT=$(REAL_RUN)/pretrain/ckpt/checkpoint_epoch_$(REAL_EPOCHS).pth \
+		LABELLED=data/real0916_test/labelled VALIDATION=data/real0916_val/validation TEST=data/real0916_test/test \
+		TEST_POINTS=8 EXTRA="--classes car" bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \
