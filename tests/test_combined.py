@@ -203,7 +203,7 @@ def test_config_errors_name_the_fix(tmp_path):
     with pytest.raises(ConfigError, match="belongs to each source"):
         build_dataset(bad.DATA_CONFIG, cfg.CLASS_NAMES)
 
-    for name in ("KittiDataset", "CombinedDataset"):  # a source is one reader, never a combination
+    for name in ("LyftDataset", "CombinedDataset"):  # a source is one reader, never a combination
         bad = copy.deepcopy(cfg)
         bad.DATA_CONFIG.SOURCES[2].DATASET = name
         with pytest.raises(ConfigError, match="SOURCES\\[2\\].DATASET"):

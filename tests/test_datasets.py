@@ -16,10 +16,10 @@ TAG = "waymo_processed_data_v0_5_0"
 
 
 def test_dataset_names_are_the_readers_and_combined_dataset(tiny_cfg):
-    assert sorted(READERS) == ["FolderDataset", "NuScenesDataset", "WaymoDataset"]
+    assert sorted(READERS) == ["FolderDataset", "KittiDataset", "NuScenesDataset", "WaymoDataset"]
     assert datasets.__all__ == {**READERS, "CombinedDataset": datasets.CombinedDataset}
     cfg = tiny_cfg()
-    cfg.DATA_CONFIG.DATASET = "KittiDataset"
+    cfg.DATA_CONFIG.DATASET = "LyftDataset"
     with pytest.raises(ConfigError, match="CombinedDataset"):  # the message lists every name a config can give
         build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES)
 

@@ -69,6 +69,11 @@ TARGETS = {
         ("cfgs/nuscenes/bevmae_cbgs_voxel0075_res3d_centerpoint.yaml", "143/558"),
     "cfgs/nuscenes_models/cbgs_voxel01_res3d_centerpoint.yaml":
         ("cfgs/nuscenes/bevmae_cbgs_voxel01_res3d_centerpoint.yaml", "143/558"),
+    # KITTI's VoxelNet family: one pre-training config, 72 encoder tensors + global_step into each
+    "cfgs/kitti_models/second.yaml": ("cfgs/kitti/bevmae_second.yaml", "73/163"),
+    "cfgs/kitti_models/pv_rcnn.yaml": ("cfgs/kitti/bevmae_second.yaml", "73/367"),
+    "cfgs/kitti_models/voxel_rcnn_car.yaml": ("cfgs/kitti/bevmae_second.yaml", "73/257"),
+    "cfgs/kitti_models/second_iou.yaml": ("cfgs/kitti/bevmae_second.yaml", "73/189"),
 }
 
 

@@ -1,6 +1,7 @@
 """Inside OpenPCDet, continued: OpenPCDet's config loader on every shipped pre-training config, OpenPCDet's
 adam_onecycle optimizer on a fixed batch, the fine-tune hand-off through tools/train.py into OpenPCDet's own
-tools/train.py for a few iterations, and stock detectors' batches with and without the plugin imported.
+tools/train.py for a few iterations, stock detectors' batches with and without the plugin imported, and
+OpenPCDet's own KittiDataset pre-training from the KITTI config.
 
 Run by `make test-openpcdet` (see tests/openpcdet_site/openpcdet_env.py for where `pcdet` comes from).
 """
@@ -279,3 +280,27 @@ def test_stock_detector_batches_are_unchanged_by_the_plugin(cfg_rel, waymo_label
     for a, b in zip(without["batches"], with_["batches"]):
         differ = sorted(k for k in a.keys() | b.keys() if k not in a or k not in b or not _equal(a[k], b[k]))
         assert not differ, f"batch keys that differ once pcdet_bevmae is imported: {differ}"
+
+
+# --------------------------------------------------------------------------------------------- KITTI
+
+
+def test_openpcdets_kitti_dataset_pretrains_from_the_kitti_config(tmp_path):
+    """OpenPCDet's own KittiDataset reads cfgs/kitti/bevmae_second.yaml label-free from its infos (which it needs;
+    this package's reader does not): the hand-placed frame of tests/test_kitti.py keeps, by OpenPCDet's own
+    FOV_POINTS_ONLY with the info's 300 x 1000 image, the same points A, B, D, G, and the batch is masked."""
+    from test_kitti import FOV_KEPT, write_tree
+
+    root = write_tree(tmp_path / "kitti")
+    info = {"point_cloud": {"num_features": 4, "lidar_idx": "000000"},
+            "image": {"image_idx": "000000", "image_shape": np.array([300, 1000])}}
+    with open(root / "kitti_infos_train.pkl", "wb") as f:
+        pickle.dump([info], f)
+    cfg = opc_cfg("cfgs/kitti/bevmae_second.yaml", REPO, ["DATA_CONFIG.DATA_PATH", str(root)])
+    dataset, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=1, dist=False, workers=0,
+                                          logger=logging.getLogger("pipeline.kitti"), training=True)
+    assert type(dataset).__module__ == "pcdet.datasets.kitti.kitti_dataset" and len(dataset) == 1
+    batch = next(iter(loader))
+    assert sorted(np.round(batch["points"][:, 4] * 10).astype(int).tolist()) == [k + 1 for k in FOV_KEPT]
+    assert batch["gt_boxes"].shape[1] == 0 and len(batch["voxel_masked"]) == len(batch["voxel_coords"]) == 4
+    assert batch["bev_mask_cells"].shape[0] > 0

@@ -41,6 +41,10 @@ STOCK_TABLES = {
     ("VoxelResBackBone8x", False): (126, "db9a06f36818d8ef"),
     ("VoxelBackBone8x", None): (72, "0700821563da0c02"),
 }
+# OpenPCDet's kitti_models/second.yaml, pv_rcnn.yaml, voxel_rcnn_car.yaml and second_iou.yaml (the same table: 4 input
+# channels x, y, z, intensity), from their stock detectors built by OpenPCDet.
+KITTI_TABLE = (72, "fc9dff9305ecc402")
+KITTI_CFG = "cfgs/kitti/bevmae_second.yaml"
 WAYMO_FEATURES = ["x", "y", "z", "intensity", "elongation"]
 NUSCENES_FEATURES = ["x", "y", "z", "intensity", "timestamp"]
 
@@ -80,7 +84,8 @@ def ckpts(tmp_path_factory):
     plain = pretrain_model("cfgs/waymo/bevmae_pretrain_voxelnet.yaml")
     nobias = pretrain_model("cfgs/nuscenes/bevmae_transfusion_lidar.yaml")
     out = {"res": save(res, root / "res.pth"), "plain": save(plain, root / "plain.pth"),
-           "nobias": save(nobias, root / "nobias.pth"), "res_model": res}
+           "nobias": save(nobias, root / "nobias.pth"), "res_model": res,
+           "kitti": save(pretrain_model(KITTI_CFG), root / "kitti.pth")}
     # The same weights as spconv 1.x stored them: [kD, kH, kW, in, out].
     state = checkpoint_state(res)
     keys = spconv_weight_keys(res)
@@ -97,6 +102,8 @@ DATASETS = {
                            "features": WAYMO_FEATURES},
     "nuscenes_dataset.yaml": {"POINT_CLOUD_RANGE": [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], "voxel": [0.1, 0.1, 0.2],
                               "features": NUSCENES_FEATURES},
+    "kitti_dataset.yaml": {"POINT_CLOUD_RANGE": [0, -40, -3, 70.4, 40, 1], "voxel": [0.05, 0.05, 0.1],
+                           "features": ["x", "y", "z", "intensity"]},
 }
 
 
@@ -134,6 +141,7 @@ def det_tree(tmp_path_factory):
         "cbgs_voxel01": det("nuscenes_models", "cbgs_voxel01_res3d_centerpoint.yaml", "nuscenes_dataset.yaml",
                             "VoxelResBackBone8x"),
         "pillar": det("waymo_models", "pillar.yaml", "waymo_dataset.yaml", "PillarBackBone8x"),
+        "kitti_second": det("kitti_models", "second.yaml", "kitti_dataset.yaml", "VoxelBackBone8x"),
         "tools": tools,
     }
 
@@ -166,6 +174,16 @@ def test_every_pretraining_config_gives_its_targets_backbone_table(cfg_rel, tabl
     backbone = {k[len("backbone_3d."):]: v for k, v in state.items() if k.startswith("backbone_3d.")}
     assert table_fingerprint(backbone) == STOCK_TABLES[table]
     assert {k.split(".")[0] for k in state} == {"global_step", "vfe", "backbone_3d", "bevmae_decoder"}
+
+
+def test_the_kitti_config_gives_the_voxelnet_familys_table():
+    encoder = BACKBONES_3D["VoxelBackBone8x"](model_cfg=EasyDict(NAME="VoxelBackBone8x"), input_channels=4,
+                                              grid_size=np.array([1408, 1600, 40]))
+    assert table_fingerprint(encoder.state_dict()) == KITTI_TABLE
+    state = pretrain_model(KITTI_CFG).state_dict()
+    backbone = {k[len("backbone_3d."):]: v for k, v in state.items() if k.startswith("backbone_3d.")}
+    assert table_fingerprint(backbone) == KITTI_TABLE
+    assert tuple(backbone["conv_input.0.weight"].shape) == (16, 3, 3, 3, 4)
 
 
 NUSCENES_TABLE = {  # issue 4's table: config -> (range, voxel, max points, max voxels train, cell, USE_BIAS)
@@ -211,6 +229,7 @@ def test_nuscenes_pretraining_configs(name):
     ("res", "cbgs_voxel01", "backbone_3d: 142/142"),
     ("plain", "centerpoint_without_resnet", "backbone_3d: 72/72"),
     ("nobias", "transfusion_lidar", "backbone_3d: 126/126"),
+    ("kitti", "kitti_second", "backbone_3d: 72/72"),
 ])
 def test_check_transfer_ok_for_each_target(ckpts, det_tree, ckpt, target, loaded, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # _BASE_CONFIG_ resolves from the config's own tools/ folder, not the cwd
@@ -233,6 +252,13 @@ def test_check_transfer_fails_on_wrong_layout(ckpts, det_tree):
     assert "backbone_3d: 24/72" in text and "shape mismatches: 6" in text and "missing from the checkpoint: 42" in text
     assert "backbone_3d.conv4.0.0.weight: detector (64, 3, 3, 3, 64), checkpoint (128, 3, 3, 3, 64)" in text
     assert "bevmae_pretrain_voxelnet.yaml" in text and "RESULT: FAIL - 48 of 72" in text
+
+
+def test_check_transfer_waymo_voxelnet_into_kitti_names_the_first_layer(ckpts, det_tree):
+    code, text = run_check(ckpts["plain"], det_tree["kitti_second"])
+    assert code == 1 and "backbone_3d: 71/72" in text
+    assert f"{FIRST_LAYER_KEY}: detector (16, 3, 3, 3, 4), checkpoint (16, 3, 3, 3, 5)" in text
+    assert "--keep_features" in text and "pre-train with the detector's POINT_FEATURE_ENCODING" in text
 
 
 def test_check_transfer_fails_on_missing_biases(ckpts, det_tree):

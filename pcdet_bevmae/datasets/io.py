@@ -13,6 +13,10 @@ def load_scan(path, num_columns):
         if path.suffix == ".npy":
             points = np.load(path, allow_pickle=False)
         elif path.suffix == ".bin":
+            size = path.stat().st_size
+            if size % 4:
+                raise BadSampleError(path, f"{size} bytes is not a whole number of float32 values (a truncated or "
+                                           "damaged file)")
             points = np.fromfile(path, dtype=np.float32)
             if points.size % num_columns:
                 raise BadSampleError(path, f"{points.size} floats is not a multiple of {num_columns} columns; "

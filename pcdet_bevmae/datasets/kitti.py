@@ -35,6 +35,7 @@ from .kitti_calib import (KittiFileError, calib_from_info, fov_mask, label_annos
 
 KITTI_COLUMNS = ("x", "y", "z", "intensity")
 LABELLED_FOLDER = "training"
+POINT_BYTES = 4 * len(KITTI_COLUMNS)
 
 
 def split_names(value, where="DATA_CONFIG.DATA_SPLIT"):
@@ -67,6 +68,9 @@ def make_info(folder, idx, image_shape=None, annos=None):
 class KittiDataset(PretrainDataset):
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
+        if not self.root_path.is_dir():
+            raise FileNotFoundError(f"DATA_CONFIG.DATA_PATH {self.root_path} is not a folder; give OpenPCDet's "
+                                    "data/kitti (ImageSets/, training/, testing/) or a folder holding velodyne/")
         src = list(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
         unknown = [name for name in src if name not in KITTI_COLUMNS]
         if unknown:
@@ -205,6 +209,10 @@ class KittiDataset(PretrainDataset):
         path = self.scan_path(info)
         if not path.is_file():
             raise BadSampleError(path, "file missing")
+        size = path.stat().st_size
+        if size % POINT_BYTES:
+            raise BadSampleError(path, f"{size} bytes is not a whole number of KITTI points ({POINT_BYTES} bytes each: "
+                                       "float32 x, y, z, reflectance); a truncated or damaged file")
         points = load_scan(path, len(KITTI_COLUMNS))
         if self.fov_only:
             points = points[fov_mask(points[:, :3], self.get_calib(info), self.image_shape(info))]

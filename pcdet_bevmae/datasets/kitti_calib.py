@@ -4,8 +4,9 @@ camera-2 field-of-view mask, the image size from a PNG header, and label_2 lines
 Conventions are OpenPCDet's (facts of its KITTI tools, implemented here):
 - calib/<id>.txt lines `KEY: v v v ...`; P2 is 3 x 4 (camera 2, rectified), R0_rect 3 x 3, Tr_velo_to_cam 3 x 4.
 - LiDAR -> rect: p_rect = R0_rect (Tr_velo_to_cam [p; 1]); rect -> LiDAR is its inverse.
-- image: (u, v, w) = P2 [p_rect; 1], pixel (u / w, v / w), depth w - P2[2, 3]; a point is in the field of view
-  when 0 <= u / w < width, 0 <= v / w < height and depth >= 0 (OpenPCDet's `FOV_POINTS_ONLY`).
+- image: (u, v, w) = P2 [p_rect; 1], depth d = w - P2[2, 3] (the rect z), pixel (u / d, v / d) (OpenPCDet divides
+  by d, not w: they differ by P2[2, 3], about 3 mm in KITTI, up to a pixel at the image edge); a point is in the
+  field of view when 0 <= u / d < width, 0 <= v / d < height and d >= 0 (OpenPCDet's `FOV_POINTS_ONLY`).
 - label_2 line: type, truncated, occluded, alpha, bbox (4), h, w, l, location x, y, z (rect frame, bottom centre of
   the box), rotation_y[, score]. LiDAR box: centre = rect_to_lidar(location) raised by h / 2, (dx, dy, dz) =
   (l, w, h), heading = -(pi / 2 + rotation_y). `DontCare` lines are dropped.
@@ -81,12 +82,13 @@ def rect_to_lidar(xyz_rect, calib):
 
 
 def rect_to_image(xyz_rect, calib):
-    """(pixels [N, 2] (u, v), depth [N]) of rectified-camera points through P2."""
+    """(pixels [N, 2] (u, v), depth [N]) of rectified-camera points through P2, as OpenPCDet projects them."""
     p2 = calib["P2"]
     uvw = np.asarray(xyz_rect, dtype=np.float64) @ p2[:, :3].T + p2[:, 3]
+    depth = uvw[:, 2] - p2[2, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        pixels = uvw[:, :2] / uvw[:, 2:3]
-    return pixels, uvw[:, 2] - p2[2, 3]
+        pixels = uvw[:, :2] / depth[:, None]
+    return pixels, depth
 
 
 def fov_mask(xyz, calib, image_shape):

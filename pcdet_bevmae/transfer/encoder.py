@@ -125,8 +125,8 @@ def mismatch_hints(plan, target_state, source_state, det_features=None, ckpt_fea
     if model_enc["name"] != ckpt_enc["name"]:
         hints.append(f"the checkpoint holds a {ckpt_enc['name']} encoder, the detector builds "
                      f"{model_enc['name']}: pre-train with the config for this detector (cfgs/waymo/"
-                     "bevmae_pretrain_voxelnet.yaml for VoxelBackBone8x, cfgs/waymo/bevmae_pretrain.yaml or "
-                     "cfgs/nuscenes/*.yaml for VoxelResBackBone8x)")
+                     "bevmae_pretrain_voxelnet.yaml or, for KITTI, cfgs/kitti/bevmae_second.yaml for VoxelBackBone8x, "
+                     "cfgs/waymo/bevmae_pretrain.yaml or cfgs/nuscenes/*.yaml for VoxelResBackBone8x)")
     elif model_enc["bias"] and ckpt_enc["bias"] is False:
         hints.append("the checkpoint's encoder has no block biases (pre-trained with USE_BIAS: False) but the "
                      "detector's has: pre-train without USE_BIAS: False, or set MODEL.BACKBONE_3D.USE_BIAS: False "
