@@ -379,3 +379,16 @@ def test_the_real_kitti_frames():
     assert box[:3] == pytest.approx([8.73, -1.86, -0.65], abs=0.01)  # 8.4 m ahead, 1.9 m to the right
     assert data.infos[0]["annos"]["num_points_in_gt"][0] > 100
     assert len(data[0]["voxel_coords"]) > 10000
+
+
+def test_the_probe_opens_the_train_and_val_splits_with_their_boxes(tree):
+    """The probe's own entry (open_frames): train split 000000 (its Car, hand-computed above: centre (10.2, 0,
+    -0.95), 4 x 1.6 x 1.5, heading -pi/2), val split 000001 (CAR_BOX)."""
+    from pcdet_bevmae.probe.features import frame_boxes, open_frames, probe_data_config
+
+    cfg = load_config(REPO / CFG, ["DATA_CONFIG.DATA_PATH", str(tree), "DATA_CONFIG.FOV_POINTS_ONLY", "False"])
+    train, val = open_frames(probe_data_config(cfg.DATA_CONFIG))
+    assert [train.frame_id(0), val.frame_id(0)] == ["000000", "000001"]
+    np.testing.assert_allclose(frame_boxes(train, 0, cfg.CLASS_NAMES)[0],
+                               [[10.2, 0.0, -0.95, 4.0, 1.6, 1.5, -np.pi / 2]], atol=1e-5)
+    np.testing.assert_allclose(frame_boxes(val, 0, cfg.CLASS_NAMES)[0], [CAR_BOX], atol=1e-5)

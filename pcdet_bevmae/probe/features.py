@@ -6,6 +6,7 @@ with the masking step removed (the VFE never sees `voxel_masked`), augmentation 
 - processed Waymo (`DATASET: WaymoDataset`, also the demo scenes): probe-training frames from the train split,
   held-out frames from the val split (DATA_SPLIT); labels from each info's `annos` (`name`, `gt_boxes_lidar`,
   `num_points_in_gt`).
+- KITTI (`DATASET: KittiDataset`): the same, with labels from label_2 + calib in the LiDAR frame.
 - nuScenes (`DATASET: NuScenesDataset`, OpenPCDet's info files): labels from each info's `gt_boxes` [N, 9] and
   `gt_names` (`num_lidar_pts` for the point filter). When both INFO_PATH lists hold frames, train and val come
   from them; when only one does (a single annotated scene), its frames are ordered by timestamp and the last
@@ -94,6 +95,22 @@ def waymo_split(data_cfg, mode):
     return WaymoDataset(cfg, class_names=None, training=False, root_path=cfg.DATA_PATH)
 
 
+def kitti_split(data_cfg, mode):
+    """The `mode` split of a KITTI layout with its labels (READ_LABELS), read as a test split."""
+    from ..datasets.kitti import KittiDataset
+
+    cfg = copy.deepcopy(data_cfg)
+    cfg.DATA_SPLIT = dict(cfg.DATA_SPLIT, test=cfg.DATA_SPLIT[mode])
+    info_path = cfg.get("INFO_PATH", {})
+    cfg.INFO_PATH = dict(info_path, test=list(info_path.get(mode, [])))
+    cfg.SAMPLED_INTERVAL = dict(cfg.get("SAMPLED_INTERVAL", {}), test=cfg.get("SAMPLED_INTERVAL", {}).get(mode, 1))
+    cfg.READ_LABELS = True
+    return KittiDataset(cfg, class_names=None, training=False, root_path=cfg.DATA_PATH)
+
+
+SPLIT_READERS = {"WaymoDataset": waymo_split, "KittiDataset": kitti_split}  # infos with Waymo-style `annos`
+
+
 def _nuscenes_dataset(data_cfg, files):
     from ..datasets.nuscenes import NuScenesDataset
 
@@ -117,8 +134,8 @@ def _nonempty_info_files(data_cfg, mode):
 
 def _all_frames(data_cfg, kind):
     """One dataset holding every frame of a DATA_PATH (train split, then val split)."""
-    if kind == "WaymoDataset":
-        first, second = waymo_split(data_cfg, "train"), waymo_split(data_cfg, "test")
+    if kind in SPLIT_READERS:
+        first, second = SPLIT_READERS[kind](data_cfg, "train"), SPLIT_READERS[kind](data_cfg, "test")
         seen = {info["frame_id"] for info in first.infos}
         first.infos = first.infos + [info for info in second.infos if info["frame_id"] not in seen]
         return first
@@ -139,8 +156,8 @@ def open_frames(data_cfg, train_frames=None, val_frames=None, val_data_path=None
         other.DATA_PATH = str(val_data_path)
         held = _all_frames(other, kind)
         return train, FrameSet(held, spread(len(held), val_frames), train.kind)
-    if kind == "WaymoDataset":
-        train_set, val_set = waymo_split(data_cfg, "train"), waymo_split(data_cfg, "test")
+    if kind in SPLIT_READERS:
+        train_set, val_set = SPLIT_READERS[kind](data_cfg, "train"), SPLIT_READERS[kind](data_cfg, "test")
         if not any("annos" in info for info in train_set.infos):
             raise ProbeError(f"{data_cfg.DATA_PATH}: the infos carry no 'annos' (boxes); the probe needs labelled "
                              "frames (tools/make_demo_data.py writes them unless --no_annos)")
@@ -169,7 +186,7 @@ def open_frames(data_cfg, train_frames=None, val_frames=None, val_data_path=None
             raise ProbeError("the nuScenes infos carry no gt_boxes / gt_names; build them with boxes")
         return FrameSet(train_set, train_idx, "nuscenes"), FrameSet(val_set, val_idx, "nuscenes")
     raise ProbeError(f"DATA_CONFIG.DATASET = {kind!r}: the probe reads labelled WaymoDataset (processed Waymo, demo "
-                     "scenes) or NuScenesDataset infos")
+                     "scenes), KittiDataset (label_2 + calib) or NuScenesDataset infos")
 
 
 def frame_boxes(frames, k, class_names, min_points=1):
