@@ -31,9 +31,27 @@ def test_paths_become_those_test_py_reads_from_its_tools_folder(tmp_path, monkey
     assert openpcdet_test_argv(["--cfg_file", str(mine)], tools.resolve()) == ["--cfg_file", str(mine)]
 
 
+def run_evaluate(*argv):
+    return subprocess.run([sys.executable, str(REPO / "tools" / "evaluate.py"), *argv], capture_output=True,
+                          text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), timeout=120)
+
+
 @pytest.mark.skipif(openpcdet.pcdet_importable(), reason="OpenPCDet is importable here")
 def test_without_openpcdet_it_says_how_to_install():
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "evaluate.py"), "--cfg_file", "x.yaml", "--ckpt",
-                           "y.pth"], capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
-    assert proc.returncode == 1
-    assert "OpenPCDet's tools/test.py" in proc.stderr and "setup.py develop" in proc.stderr
+    proc = run_evaluate("--cfg_file", "x.yaml", "--ckpt", "y.pth")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    message = proc.stderr.strip()
+    # the fix is pcdet importable in this very Python; OPENPCDET_ROOT alone cannot make test.py import it
+    assert message.startswith("tools/evaluate.py runs OpenPCDet's tools/test.py, which imports pcdet, and `import "
+                              f"pcdet` fails in {sys.executable}. Install OpenPCDet into this environment")
+    assert "python setup.py develop" in message and "OPENPCDET_ROOT" not in message
+
+
+@pytest.mark.skipif(openpcdet.pcdet_importable(), reason="OpenPCDet is importable here")
+@pytest.mark.parametrize("flag", ["--help", "-h"])
+def test_help_works_without_openpcdet(flag):
+    proc = run_evaluate(flag, "--cfg_file", "x.yaml")
+    assert proc.returncode == 0 and proc.stderr == ""
+    assert proc.stdout.startswith("usage: tools/evaluate.py --cfg_file DETECTOR_CFG --ckpt CKPT")
+    assert "tools/evaluate.py --version" in proc.stdout and "--batch_size, the total over all GPUs" in proc.stdout
+    assert f"`import pcdet` fails in {sys.executable}" in proc.stdout  # why test.py's own flags are not listed

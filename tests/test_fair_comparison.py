@@ -31,7 +31,7 @@ def test_the_script_chooses_on_validation_and_scores_the_chosen_arms(tiny_scenes
     assert {r["steps"] for r in json.loads((out / "val_random_long.json").read_text())["runs"]} == {2}
     choice = (out / "choice.txt").read_text()
     assert "pretrained=" in choice and "random=" in choice
-    test_runs = [r for name in ("test_pretrained", "test_random_a", "test_random_b")
+    test_runs = [r for name in ("test_pretrained_s0", "test_pretrained_s1", "test_random_s0", "test_random_s1")
                  for r in json.loads((out / f"{name}.json").read_text())["runs"]]
     assert sorted({r["seed"] for r in test_runs}) == [0, 1]
     assert len([r for r in test_runs if r["init"] == "pretrained"]) == 2

@@ -1,11 +1,13 @@
 """tools/finetune.py without OpenPCDet: what it says for a detector config, a pre-training config and a broken
-one (the hand-off itself, with OpenPCDet, is in test_openpcdet_bridge.py)."""
+one, and the command line the hand-off gives OpenPCDet's train.py for --batch_size and --dist_timeout (the
+hand-off itself, with OpenPCDet, is in test_openpcdet_bridge.py)."""
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from easydict import EasyDict
 
 from pcdet_bevmae.compat import openpcdet, openpcdet_train
 
@@ -58,3 +60,83 @@ def test_config_errors_name_the_file(tmp_path):
         openpcdet_train.main(["--cfg_file", str(empty)])
     with pytest.raises(SystemExit):  # argparse: --cfg_file is required
         openpcdet_train.main([])
+
+
+# ------------------------------------------------------------------ --batch_size and --dist_timeout in the hand-off
+# OpenPCDet's train.py / test.py divide their --batch_size by what init_dist_<launcher> returns: 1 (none), the
+# world size (slurm), torch.cuda.device_count() of one node (pytorch). Ours is the total over all ranks of all nodes.
+
+@pytest.mark.parametrize("total, launcher, world, gpus, passed, per_rank", [
+    (32, "pytorch", 8, 8, 32, 4),     # 1 node x 8 GPUs: 32 // 8 = 4 per GPU, 8 ranks -> 32
+    (64, "pytorch", 16, 8, 32, 4),    # 2 nodes x 8: OpenPCDet gets 32, 32 // 8 = 4 per GPU, 16 ranks -> 64
+    (128, "pytorch", 32, 8, 32, 4),   # 4 nodes x 8
+    (32, "pytorch", 4, 8, 64, 8),     # 4 ranks on an 8-GPU node: 64 // 8 = 8 per rank, 4 ranks -> 32
+    (64, "slurm", 16, 8, 64, 4),      # slurm: OpenPCDet divides by the world size itself
+    (6, "none", 1, 0, 6, 6),          # one process takes it all
+])
+def test_openpcdet_batch_size_keeps_the_total_over_all_ranks(total, launcher, world, gpus, passed, per_rank):
+    assert openpcdet_train.openpcdet_batch_size(total, launcher, world, gpus) == (passed, per_rank)
+
+
+@pytest.mark.parametrize("total, launcher, world, gpus, match", [
+    (50, "pytorch", 16, 8, "--batch_size 50 is the total over all 16 ranks and must be divisible by it"),
+    (50, "slurm", 16, 8, "use a multiple of 16"),
+    (16, "pytorch", 2, 0, r"torch.cuda.device_count\(\), which is 0 here"),
+    (16, "mpi", 2, 8, "use none, pytorch or slurm"),
+])
+def test_openpcdet_batch_size_refusals(total, launcher, world, gpus, match):
+    with pytest.raises(openpcdet_train.HandOffError, match=match):
+        openpcdet_train.openpcdet_batch_size(total, launcher, world, gpus)
+
+
+def hand_off_argv(tmp_path, argv, env, gpus_per_node=8):
+    tools = tmp_path / "OpenPCDet" / "tools"
+    (tools / "cfgs" / "waymo_models").mkdir(parents=True, exist_ok=True)
+    cfg_file = tools / "cfgs" / "waymo_models" / "centerpoint.yaml"
+    cfg_file.write_text("MODEL: {NAME: CenterPoint}\n")
+    cfg = EasyDict(MODEL=EasyDict(NAME="CenterPoint"))
+    return openpcdet_train.openpcdet_argv(["--cfg_file", str(cfg_file)] + argv, cfg, cfg_file, tools.resolve(),
+                                          env=env, gpus_per_node=gpus_per_node)
+
+
+def test_the_hand_off_passes_a_batch_openpcdet_divides_into_the_same_frames_per_rank(tmp_path):
+    # 2 nodes x 8 GPUs under torchrun, --batch_size 64 in all; --dist_timeout (ours only) dropped in both forms
+    env = {"WORLD_SIZE": "16", "LOCAL_WORLD_SIZE": "8", "RANK": "9", "LOCAL_RANK": "1"}
+    out, _, notes = hand_off_argv(tmp_path, ["--launcher", "pytorch", "--batch_size", "64", "--dist_timeout", "60",
+                                             "--epochs", "3", "--set", "OPTIMIZATION.LR", "0.006"], env)
+    assert out == ["--cfg_file", "cfgs/waymo_models/centerpoint.yaml", "--launcher", "pytorch", "--batch_size", "32",
+                   "--epochs", "3", "--set", "OPTIMIZATION.LR", "0.006"]
+    assert int(out[out.index("--batch_size") + 1]) // 8 * 16 == 64  # OpenPCDet: // device_count, x 16 ranks
+    assert notes == [
+        "--batch_size 64 is the total over 16 ranks (4 per rank); OpenPCDet's train.py and test.py divide their "
+        "--batch_size by the 8 GPUs of one node under --launcher pytorch, so they are given --batch_size 32 (their "
+        "log's total_batch_size counts one node: 32)",
+        "--dist_timeout is not passed on: OpenPCDet's train.py has no such flag; its process group keeps torch's "
+        "default timeout"]
+    out, _, notes = hand_off_argv(tmp_path, ["--launcher=pytorch", "--batch_size=32", "--dist_timeout=60"],
+                                  {"WORLD_SIZE": "8"})
+    assert out[2:] == ["--launcher", "pytorch", "--batch_size", "32"] and len(notes) == 1  # one node: unchanged
+    # slurm: OpenPCDet divides by the world size, the total passes unchanged; no launcher: unchanged
+    out, _, notes = hand_off_argv(tmp_path, ["--launcher", "slurm", "--batch_size", "64"], {"SLURM_NTASKS": "16"})
+    assert out[-2:] == ["--batch_size", "64"] and notes == []
+    out, _, _ = hand_off_argv(tmp_path, ["--batch_size", "6"], {})
+    assert out[-2:] == ["--batch_size", "6"]
+    # without --batch_size each rank takes BATCH_SIZE_PER_GPU in both: nothing to translate, no launcher env read
+    out, _, _ = hand_off_argv(tmp_path, ["--launcher", "pytorch"], {})
+    assert out[2:] == ["--launcher", "pytorch"]
+    with pytest.raises(openpcdet_train.HandOffError, match=r"WORLD_SIZE is 'not set'; start the run with torchrun"):
+        hand_off_argv(tmp_path, ["--launcher", "pytorch", "--batch_size", "64"], {})
+    with pytest.raises(openpcdet_train.HandOffError, match="must be divisible"):
+        hand_off_argv(tmp_path, ["--launcher", "slurm", "--batch_size", "20"], {"SLURM_NTASKS": "16"})
+
+
+def test_evaluation_passes_the_batch_the_same_way(tmp_path):
+    from pcdet_bevmae.compat.evaluate import openpcdet_test_argv
+
+    tools = tmp_path / "tools"
+    tools.mkdir()
+    notes = []
+    out = openpcdet_test_argv(["--launcher", "pytorch", "--batch_size", "128", "--eval_all"], tools,
+                              env={"WORLD_SIZE": "16"}, gpus_per_node=8, notes=notes)
+    assert out == ["--launcher", "pytorch", "--batch_size", "64", "--eval_all"] and len(notes) == 1
+    assert openpcdet_test_argv(["--batch_size=4"], tools, env={}, gpus_per_node=0) == ["--batch_size", "4"]

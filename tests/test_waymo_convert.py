@@ -329,3 +329,42 @@ def test_split_option_and_builder_loads_without_the_package(tmp_path):
     src = "".join((REPO / "pcdet_bevmae" / "datasets" / "waymo_convert" / name).read_text()
                   for name in os.listdir(REPO / "pcdet_bevmae" / "datasets" / "waymo_convert") if name.endswith(".py"))
     assert "from .." not in src and "import pcdet_bevmae" not in src
+
+
+def test_files_no_list_or_folder_places_are_refused_before_anything_is_written(tmp_path):
+    """Without ImageSets (OpenPCDet's lists not copied) and without training/ validation/ folders, nothing says
+    which segments are val: the tool stops, naming the missing lists and the fixes, and writes nothing."""
+    raw, out = tmp_path / "raw_data", tmp_path / "waymo"
+    raw.mkdir()
+    for name in ("segment-aaa", "segment-bbb"):
+        write_records(raw / f"{name}.tfrecord", [make_frame().SerializeToString()])
+    tool = load_create_infos()
+    with pytest.raises(SystemExit) as stop:
+        tool.main(["waymo", "--raw", str(raw), "--out", str(out), "--workers", "1", "--quiet"])
+    message = str(stop.value.code)
+    assert message.startswith("create_infos waymo: cannot tell train from val for 2 of 2 tfrecords "
+                              "(segment-aaa.tfrecord, segment-bbb.tfrecord): ")
+    assert f"{out / 'ImageSets'} has no train.txt or val.txt" in message
+    assert "cp ../OpenPCDet/data/waymo/ImageSets/train.txt ../OpenPCDet/data/waymo/ImageSets/val.txt" in message
+    assert "--unlisted train" in message
+    assert not out.exists()  # refused before any conversion
+
+    # the lists copied (val.txt names bbb; train.txt names aaa): each goes where its list says
+    (out / "ImageSets").mkdir(parents=True)
+    (out / "ImageSets" / "val.txt").write_text("segment-bbb.tfrecord\n")
+    with pytest.raises(SystemExit, match=r"for 1 of 2 tfrecords \(segment-aaa.tfrecord\): .* has no train.txt,"):
+        tool.main(["waymo", "--raw", str(raw), "--out", str(out), "--workers", "1", "--quiet"])
+    (out / "ImageSets" / "train.txt").write_text("segment-aaa.tfrecord\n")
+    assert tool.main(["waymo", "--raw", str(raw), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    assert (out / "ImageSets" / "val.txt").read_text() == "segment-bbb.tfrecord\n"
+    assert (out / "ImageSets" / "train.txt").read_text() == "segment-aaa.tfrecord\n"
+
+    # a file the lists do not name, placed on purpose with --unlisted; the listed ones keep their splits
+    write_records(raw / "segment-ccc.tfrecord", [make_frame().SerializeToString()])
+    with pytest.raises(SystemExit, match=r"1 of 3 tfrecords \(segment-ccc.tfrecord\): .*train.txt and val.txt do "
+                                         "not list them"):
+        tool.main(["waymo", "--raw", str(raw), "--out", str(out), "--workers", "1", "--quiet"])
+    assert tool.main(["waymo", "--raw", str(raw), "--out", str(out), "--workers", "1", "--quiet",
+                      "--unlisted", "train"]) == 0
+    assert (out / "ImageSets" / "train.txt").read_text() == "segment-aaa.tfrecord\nsegment-ccc.tfrecord\n"
+    assert (out / "ImageSets" / "val.txt").read_text() == "segment-bbb.tfrecord\n"

@@ -24,6 +24,8 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.version import add_version_flag  # noqa: E402
+
 from pcdet_bevmae.compat.openpcdet import check_transfer
 from pcdet_bevmae.engine.checkpoint import CheckpointError
 from pcdet_bevmae.transfer import TransferError
@@ -31,6 +33,7 @@ from pcdet_bevmae.transfer import TransferError
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(parser)
     parser.add_argument("--ckpt", required=True, help="pre-trained checkpoint (model_state with backbone_3d.*)")
     parser.add_argument("--cfg_file", required=True, help="detector config (OpenPCDet's or the project's)")
     parser.add_argument("--base_dir", default=None,

@@ -4,7 +4,10 @@
         nuScenes tables -> DATA_PATH/VERSION/nuscenes_infos_10sweeps_{train,val}.pkl (needs nuscenes-devkit);
         --split all: every scene on disk -> nuscenes_infos_10sweeps_all.pkl
     python tools/create_infos.py waymo --raw DIR_OF_TFRECORDS --out data/waymo [--workers 8] [--split auto]
-        Waymo tfrecords -> OpenPCDet's processed layout (no TensorFlow); finished sequences are skipped
+        Waymo tfrecords -> OpenPCDet's processed layout (no TensorFlow); finished sequences are skipped. Each file
+        goes to the split OUT/ImageSets/<split>.txt lists it in (copy OpenPCDet's data/waymo/ImageSets first),
+        else its folder's name says (training / validation / testing); one neither places stops the run before
+        anything is written, unless --unlisted train|val|test names its split
 
 The builders import nothing but numpy and their own libraries (the devkit, protobuf), so this script also runs
 in an environment without torch, e.g. one made just for the devkit, which pins numpy < 2.
@@ -38,8 +41,17 @@ def _load(module, private_name):
     return mod
 
 
+def _version():
+    """pcdet_bevmae/version.py on its own (it imports nothing, so --version needs no torch)."""
+    spec = importlib.util.spec_from_file_location("_bevmae_version", REPO / "pcdet_bevmae" / "version.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    _version().add_version_flag(parser)
     sub = parser.add_subparsers(dest="dataset", required=True)
 
     nus = sub.add_parser("nuscenes", help="nuScenes info files from the raw tables (nuscenes-devkit)")
@@ -60,7 +72,11 @@ def parse_args(argv=None):
     way.add_argument("--workers", type=int, default=None, help="parallel processes (default: all cores)")
     way.add_argument("--split", default="auto",
                      help="ImageSets split of these files: train, val, test, or auto (already listed in "
-                          "ImageSets, else the folder name training/validation/testing, else train)")
+                          "OUT/ImageSets/<split>.txt, else the folder name training/validation/testing; a file "
+                          "neither tells is refused unless --unlisted names its split)")
+    way.add_argument("--unlisted", choices=["train", "val", "test"], default=None,
+                     help="--split auto: the split of files that no ImageSets list and no folder name places "
+                          "(default: refuse, naming the lists to copy: OpenPCDet's data/waymo/ImageSets)")
     way.add_argument("--no_verify_crc", action="store_true", help="skip the record checksums")
     way.add_argument("--quiet", action="store_true")
     return parser.parse_args(argv)
@@ -81,7 +97,7 @@ def main(argv=None):
     convert = _load("waymo_convert", "_bevmae_waymo_convert")
     try:
         summary = convert.convert_tfrecords(args.raw, args.out, processed_tag=args.processed_tag,
-                                            workers=args.workers, split=args.split,
+                                            workers=args.workers, split=args.split, unlisted=args.unlisted,
                                             verify_crc=not args.no_verify_crc, progress=not args.quiet)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"create_infos waymo: {err}")

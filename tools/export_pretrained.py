@@ -28,12 +28,15 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.version import add_version_flag  # noqa: E402
+
 from pcdet_bevmae.engine.checkpoint import CheckpointError
 from pcdet_bevmae.transfer import TransferError, export_backbone, parse_feature_list
 
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(parser)
     parser.add_argument("--ckpt", required=True, help="checkpoint to export from")
     parser.add_argument("--out", required=True, help="output .pth")
     parser.add_argument("--keep_features", default=None,

@@ -16,11 +16,14 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.version import add_version_flag  # noqa: E402
+
 
 def main(argv=None):
     from pcdet_bevmae.viz.loss_curve import EventFileError, read_scalars
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(parser)
     parser.add_argument("runs", nargs="+", help="output directories of tools/train.py (their tensorboard/ folder), "
                                                 "or --json files of tools/probe.py --finetune (each run's loss)")
     parser.add_argument("--tag", default="train/loss")

@@ -10,6 +10,8 @@ try:
 except ImportError:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.version import add_version_flag  # noqa: E402
+
 from pcdet_bevmae.demo import write_folder, write_waymo_processed
 
 META_FILE = "demo_meta.json"
@@ -19,6 +21,7 @@ GENERATOR_VERSION = 1  # bump when the generator's output changes
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__)
+    add_version_flag(parser)
     parser.add_argument("--out", default="data/demo", help="output directory")
     parser.add_argument("--num_frames", type=int, default=24, help="total number of frames")
     parser.add_argument("--frames_per_sequence", type=int, default=8)

@@ -34,11 +34,28 @@ def _load():
     return mod
 
 
+class _NuScenesOrOwnVersion(argparse.Action):
+    """--version VERSION is the nuScenes version, as in create_infos.py nuscenes; --version alone prints this
+    package's, as in every other tool (pcdet_bevmae/version.py, loaded on its own: it imports nothing)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        if values is None:
+            spec = importlib.util.spec_from_file_location("_bevmae_version", REPO / "pcdet_bevmae" / "version.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            print(mod.version_text())
+            parser.exit()
+        setattr(namespace, self.dest, values)
+
+
 def parse_args(argv=None, split=None):
     split = split or _load()
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--data", required=True, help="DATA_PATH of the source: VERSION/ holds the info files")
-    parser.add_argument("--version", default="v1.0-mini", choices=["v1.0-trainval", "v1.0-test", "v1.0-mini"])
+    parser.add_argument("--version", nargs="?", const=None, default="v1.0-mini", action=_NuScenesOrOwnVersion,
+                        choices=["v1.0-trainval", "v1.0-test", "v1.0-mini"],
+                        help="nuScenes version of the source (default v1.0-mini); alone: print the pcdet_bevmae "
+                             "version and exit")
     parser.add_argument("--part", action="append", required=True, metavar="NAME=FIRST-LAST",
                         help="a part: frame indices in time order, both included (repeat; earlier parts win)")
     parser.add_argument("--out", required=True, help="output folder: one DATA_PATH per part and split.json")

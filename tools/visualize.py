@@ -19,9 +19,12 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pcdet_bevmae.version import add_version_flag  # noqa: E402
+
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_version_flag(parser)
     parser.add_argument("--ckpt", required=True, help="a checkpoint of tools/train.py (model_state)")
     parser.add_argument("--cfg_file", required=True)
     parser.add_argument("--frame", required=True, help="one scan, .npy or .bin")

@@ -13,8 +13,9 @@
 # 1. Validation: each init at every lr of GRID (two processes), and --report chooses the lr per init.
 # 2. Random init at its lr for 2 x STEPS on validation: if its mean box_map is higher than at STEPS, its test runs
 #    ("each at its best") get 2 x STEPS. The pre-trained init's test runs start meanwhile.
-# 3. Test: pre-trained at its lr; random init at that lr ("same rate") and at its own ("each at its best"); the
-#    report joins the files. Every file lands in OUT (JSON runs, the reports as text).
+# 3. Test: pre-trained at its lr; random init at that lr ("same rate") and at its own ("each at its best"), one file
+#    per init and seed; the report joins them. Every file lands in OUT (JSON runs, logs, the reports as text), and a
+#    run whose file is there is not run again.
 set -euo pipefail
 if [ $# -ne 1 ]; then
     echo "usage: $0 OUT   (settings from the environment; see the header)" >&2
@@ -45,27 +46,32 @@ done
 probe() { "$PY" "$REPO/tools/probe.py" --cfg_file "$CFG" --data "$LABELLED" --finetune --draw_frames \
     --batch_size 2 --lr 0.002 --compare "$CKPT" "$@" $EXTRA; }
 
+# Each run's file is kept: a step whose files exist is not run again (a stopped study resumes where it was).
+run_to() {  # run_to FILE probe-args...: the run unless FILE exists
+    local file=$1; shift
+    [ -f "$file" ] || probe "$@" --json "$file" > "${file%.json}.log" 2>&1
+}
+
 echo "== 1. validation grid ($GRID), $VAL_POINTS labelled frames, $VAL_SEEDS seeds, $STEPS steps"
 for init in pretrained random; do
-    probe --val_data "$VALIDATION" --steps "$STEPS" --eval_every 24 --train_frames "$VAL_POINTS" --seed 0 \
-        --seeds "$VAL_SEEDS" --encoder_lr "$GRID" --inits $init --json "$OUT/val_$init.json" \
-        > "$OUT/val_$init.log" 2>&1 &
+    run_to "$OUT/val_$init.json" --val_data "$VALIDATION" --steps "$STEPS" --eval_every 24 \
+        --train_frames "$VAL_POINTS" --seed 0 --seeds "$VAL_SEEDS" --encoder_lr "$GRID" --inits $init &
 done
 wait
 "$PY" "$REPO/tools/probe.py" --report "$OUT/val_pretrained.json" "$OUT/val_random.json" | tee "$OUT/val_report.txt"
 CHOICE=$(grep -o 'best_encoder_lr pretrained=[^ ]*' "$OUT/val_report.txt" | cut -d' ' -f2)
 RANDOM_LR=${CHOICE##*random=}
 LONG=$((2 * STEPS))
+LAST_SEED=$((TEST_SEEDS - 1))
 
-echo "== 2. random init at $RANDOM_LR for $LONG steps on validation; pre-trained test runs meanwhile"
-probe --val_data "$VALIDATION" --steps "$LONG" --eval_every 24 --train_frames "$VAL_POINTS" --seed 0 \
-    --seeds "$VAL_SEEDS" --encoder_lr "$RANDOM_LR" --inits random --json "$OUT/val_random_long.json" \
-    > "$OUT/val_random_long.log" 2>&1 &
+echo "== 2. random init at $RANDOM_LR for $LONG steps on validation; the pre-trained test runs meanwhile"
+run_to "$OUT/val_random_long.json" --val_data "$VALIDATION" --steps "$LONG" --eval_every 24 \
+    --train_frames "$VAL_POINTS" --seed 0 --seeds "$VAL_SEEDS" --encoder_lr "$RANDOM_LR" --inits random &
 LONG_PID=$!
-probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed 0 --seeds "$TEST_SEEDS" \
-    --best_encoder_lr "$CHOICE" --inits pretrained --json "$OUT/test_pretrained.json" \
-    > "$OUT/test_pretrained.log" 2>&1 &
-PRE=$!
+(for s in $(seq 0 "$LAST_SEED"); do
+    run_to "$OUT/test_pretrained_s$s.json" --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" \
+        --seed "$s" --seeds 1 --best_encoder_lr "$CHOICE" --inits pretrained || exit 1
+done) &
 wait "$LONG_PID"
 "$PY" "$REPO/tools/probe.py" --report "$OUT/val_random_long.json" | tee "$OUT/val_random_long_report.txt"
 RANDOM_STEPS=$("$PY" - "$OUT/val_random.json" "$OUT/val_random_long.json" "$RANDOM_LR" "$STEPS" "$LONG" <<'PY'
@@ -83,15 +89,13 @@ CHOICE_TEST=$CHOICE
 [ "$RANDOM_STEPS" = "$STEPS" ] || CHOICE_TEST="$CHOICE,random_steps=$RANDOM_STEPS"
 echo "test choice: $CHOICE_TEST" | tee "$OUT/choice.txt"
 
-echo "== 3. random-init test runs ($CHOICE_TEST), two processes by seed"
-HALF=$(( (TEST_SEEDS + 1) / 2 ))
-probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed 0 --seeds "$HALF" \
-    --best_encoder_lr "$CHOICE_TEST" --inits random --json "$OUT/test_random_a.json" > "$OUT/test_random_a.log" 2>&1 &
-if [ "$TEST_SEEDS" -gt "$HALF" ]; then
-    wait "$PRE"
-    probe --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" --seed "$HALF" \
-        --seeds $((TEST_SEEDS - HALF)) --best_encoder_lr "$CHOICE_TEST" --inits random \
-        --json "$OUT/test_random_b.json" > "$OUT/test_random_b.log" 2>&1 &
-fi
-wait
-"$PY" "$REPO/tools/probe.py" --report "$OUT"/test_pretrained.json "$OUT"/test_random_*.json | tee "$OUT/test_report.txt"
+echo "== 3. random-init test runs ($CHOICE_TEST): even and odd seeds side by side, a file per seed"
+for parity in 0 1; do
+    (for s in $(seq "$parity" 2 "$LAST_SEED"); do
+        run_to "$OUT/test_random_s$s.json" --val_data "$TEST" --steps "$STEPS" --train_frames "$TEST_POINTS" \
+            --seed "$s" --seeds 1 --best_encoder_lr "$CHOICE_TEST" --inits random || exit 1
+    done) &
+done
+wait  # the pre-trained lane too
+"$PY" "$REPO/tools/probe.py" --report "$OUT"/test_pretrained_s*.json "$OUT"/test_random_s*.json \
+    | tee "$OUT/test_report.txt"
