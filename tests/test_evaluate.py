@@ -53,5 +53,5 @@ def test_help_works_without_openpcdet(flag):
     proc = run_evaluate(flag, "--cfg_file", "x.yaml")
     assert proc.returncode == 0 and proc.stderr == ""
     assert proc.stdout.startswith("usage: tools/evaluate.py --cfg_file DETECTOR_CFG --ckpt CKPT")
-    assert "tools/evaluate.py --version" in proc.stdout and "--batch_size, the total over all GPUs" in proc.stdout
+    assert "tools/evaluate.py --version" in proc.stdout and "--batch_size, the total over all GPUs of all nodes" in proc.stdout
     assert f"`import pcdet` fails in {sys.executable}" in proc.stdout  # why test.py's own flags are not listed

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from pcdet_bevmae.compat.spconv_wheels import (SpconvWheelError, check_single_spconv, installed_spconv_wheels,
-                                               wheel_for_torch)
+                                               spconv_extra_for_torch, wheel_for_torch)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -23,6 +23,36 @@ def test_spconv_wheel_names():
     assert installed_spconv_wheels(dists) == ["spconv", "spconv-cu121", "spconv-cu124"]
     assert wheel_for_torch(None) == "spconv" and wheel_for_torch("12.4") == "spconv-cu124"
     assert wheel_for_torch("11.8") == "spconv-cu118"
+
+
+@pytest.mark.parametrize("cuda, extra", [(None, "cpu"), ("11.8", "cu118"), ("12.1", "cu121"), ("12.4", "cu124"),
+                                         ("12.6", "cu126"), ("12.4.1", "cu124")])
+def test_the_spconv_wheel_for_each_torch_build_of_the_table(cuda, extra):
+    assert spconv_extra_for_torch(cuda) == (extra, None)
+
+
+def test_a_newer_cuda_12_takes_the_newest_wheel_with_a_note_and_others_are_refused():
+    extra, note = spconv_extra_for_torch("12.8")
+    assert extra == "cu126" and "newer than the newest spconv wheel's (12.6)" in note and "gpu.sh" in note
+    assert wheel_for_torch("12.9") == "spconv-cu126"
+    for cuda in ("13.0", "11.7", "10.2"):
+        with pytest.raises(SpconvWheelError, match=f"torch is built for CUDA {cuda}, and no spconv wheel fits it"):
+            spconv_extra_for_torch(cuda)
+        assert wheel_for_torch(cuda) is None
+
+
+@pytest.mark.parametrize("cuda, flag, out, code", [("'12.4'", "--extra", "cu124\n", 0),
+                                                   ("'12.1'", "--wheel", "spconv-cu121\n", 0),
+                                                   ("None", "--wheel", "spconv\n", 0), ("'13.0'", "--extra", "", 1)])
+def test_the_makefiles_pick_reads_the_installed_torch(tmp_path, cuda, flag, out, code):
+    """The file run as a script (what SPCONV_EXTRA=auto runs), with a stand-in torch whose version.cuda is given."""
+    (tmp_path / "torch").mkdir()
+    (tmp_path / "torch" / "__init__.py").write_text(f"class version:\n    cuda = {cuda}\n")
+    proc = subprocess.run([sys.executable, str(REPO / "pcdet_bevmae" / "compat" / "spconv_wheels.py"), flag],
+                          capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
+    assert (proc.stdout, proc.returncode) == (out, code), proc.stderr
+    if code:
+        assert proc.stderr.startswith("SPCONV_EXTRA=auto: torch is built for CUDA 13.0")
 
 
 def test_one_wheel_passes_two_are_refused_with_the_fix():

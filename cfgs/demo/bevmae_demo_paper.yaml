@@ -1,6 +1,9 @@
 # The paper's recipe on the generated demo scenes: cfgs/demo/bevmae_demo.yaml with the paper's reconstruction
 # target written out (COORD_TARGET: normalized, offsets / (cell_x, cell_y, range height), and W_DENSITY: 1),
 # whatever the shipped default is. The ablations of make probe-ablations (cfgs/demo/ablations/) start from it.
+# Its masking, token, decoder, heads and targets are those of cfgs/waymo/bevmae_pretrain_paper.yaml (what of them is
+# the paper's and what this project's reading: there, and docs/pretraining.md); its grid, lr, batch and schedule
+# are the demo's, sized for a CPU, not the paper's.
 # Written out in full (one _BASE_CONFIG_ level) so that OpenPCDet's cfg_from_yaml_file loads it too.
 CLASS_NAMES: ['Vehicle', 'Pedestrian', 'Cyclist']
 

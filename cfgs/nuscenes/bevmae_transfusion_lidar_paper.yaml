@@ -1,6 +1,15 @@
 # The paper's recipe for BEV-MAE pre-training of the encoder of OpenPCDet's nuscenes_models/transfusion_lidar.yaml:
 # cfgs/nuscenes/bevmae_transfusion_lidar.yaml with the paper's reconstruction target written out (COORD_TARGET:
 # normalized, offsets / (cell_x, cell_y, range height), and W_DENSITY: 1), whatever the shipped default is.
+# The paper's (arXiv 2212.05758): BEV-cell masking at ratio 0.7, the learnable point token, one 3x3 conv decoder,
+# 20 predicted points per masked cell, Chamfer on offsets to the cell centre with x, y divided by the cell size,
+# Smooth-L1 on the points of a cell per occupied volume, Adam one-cycle at lr 3e-4 with a batch of 4, a key frame
+# and 9 sweeps. Not fixed by the paper, so this project's reading: TransFusion-L's grid (neither the paper nor the
+# official code has a nuScenes pre-training config), z divided by the range's height, masks drawn per sample, every
+# point of a cell, the occupied volume as occupied fine voxels x one voxel's volume (DENSITY_TARGET:
+# occupied_volume; the official code computes another density, DENSITY_TARGET: official), loss weights 1 and 1,
+# and the other optimizer keys (the official Waymo config's). docs/pretraining.md, "What the *_paper.yaml configs
+# take from the paper", has the table.
 # One _BASE_CONFIG_ level only (the dataset config), so OpenPCDet's cfg_from_yaml_file reads it too.
 CLASS_NAMES: ['car', 'truck', 'construction_vehicle', 'bus', 'trailer',
               'barrier', 'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone']

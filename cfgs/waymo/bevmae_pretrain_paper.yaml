@@ -1,6 +1,14 @@
-# The paper's recipe for BEV-MAE pre-training of the encoder of OpenPCDet's waymo_models/centerpoint.yaml, exactly:
+# The paper's recipe for BEV-MAE pre-training of the encoder of OpenPCDet's waymo_models/centerpoint.yaml:
 # cfgs/waymo/bevmae_pretrain.yaml with the paper's reconstruction target written out (COORD_TARGET: normalized,
 # offsets / (cell_x, cell_y, range height), and the density term, W_DENSITY: 1), whatever the shipped default is.
+# The paper's (arXiv 2212.05758): BEV-cell masking at ratio 0.7, the learnable point token, one 3x3 conv decoder,
+# 20 predicted points per masked cell, Chamfer on offsets to the cell centre with x, y divided by the cell size,
+# Smooth-L1 on the points of a cell per occupied volume, Adam one-cycle at lr 3e-4 with a batch of 4, 20 epochs on
+# 20% of the frames. Not fixed by the paper, so this project's reading: z divided by the range's height (as the
+# official code), masks drawn per sample (official: one per batch), every point of a cell (official: at most 30),
+# the occupied volume as occupied fine voxels x one voxel's volume (DENSITY_TARGET: occupied_volume; the official
+# code computes another density, DENSITY_TARGET: official), loss weights 1 and 1, and the other optimizer keys (the
+# official config's). docs/pretraining.md, "What the *_paper.yaml configs take from the paper", has the table.
 # The paper's ablations (cfgs/waymo/ablations/) start from it. DATA_PROCESSOR restates the dataset config's steps
 # (lists replace wholesale); one _BASE_CONFIG_ level, so OpenPCDet's cfg_from_yaml_file reads it too.
 CLASS_NAMES: ['Vehicle', 'Pedestrian', 'Cyclist']

@@ -8,9 +8,12 @@ loud failure when an encoder weight would keep its initial value, unless `MODEL.
 OpenPCDet's train.py runs as OpenPCDet runs it: from its tools/ folder (found next to the `pcdet` package, or
 at $OPENPCDET_ROOT/tools), so `_BASE_CONFIG_: cfgs/dataset_configs/...` in detector configs resolves there and
 the output goes to OpenPCDet/output/<group>/<tag>/<extra_tag>. Paths on our command line are made absolute
-first. Flags only our pre-training has (--output_dir, --seed, --no_progress) are dropped with a note;
-`--local-rank` becomes `--local_rank`. During the run torch's weights-only unpickler accepts numpy scalars, which
-OpenPCDet's own checkpoints contain (torch>=2.6 otherwise refuses them in its resume and evaluation).
+first. Flags only our pre-training has (--output_dir, --seed, --no_progress, --dist_timeout) are dropped with a
+note; `--local-rank` becomes `--local_rank`. `--batch_size` means what it means in pre-training, the total over
+all ranks of all nodes: OpenPCDet's train.py divides its own by the GPUs of one node under `--launcher pytorch`,
+so the hand-off passes it the value that gives the same frames per rank (`openpcdet_batch_size`). During the run
+torch's weights-only unpickler accepts numpy scalars, which OpenPCDet's own checkpoints contain (torch>=2.6
+otherwise refuses them in its resume and evaluation).
 """
 import argparse
 import os
@@ -19,16 +22,19 @@ import sys
 from pathlib import Path
 
 from ..config import ConfigError
-from . import spconv_cpu
 from ..defaults import DETECTOR_DEFAULTS, MASKING_STEPS
+from ..version import add_version_flag
+from . import spconv_cpu
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
                 "--launcher", "--tcp_port", "--seed", "--local_rank", "--local-rank", "--max_ckpt_save_num",
-                "--output_dir"}
+                "--output_dir", "--dist_timeout"}
 _DROPPED = {"--output_dir": "OpenPCDet writes to OpenPCDet/output/<group>/<cfg>/<extra_tag>",
             "--seed": "OpenPCDet seeds with --fix_random_seed (666 + rank)",
-            "--no_progress": "OpenPCDet's train.py has no such flag"}
+            "--no_progress": "OpenPCDet's train.py has no such flag",
+            "--dist_timeout": "OpenPCDet's train.py has no such flag; its process group keeps torch's default "
+                              "timeout"}
 _PATH_FLAGS = ("--ckpt", "--pretrained_model")
 
 
@@ -103,9 +109,71 @@ def pretrained_strict(model_cfg):
     return strict
 
 
-def openpcdet_argv(argv, cfg, cfg_file, tools_dir):
-    """(argv for OpenPCDet's train.py, pretrained checkpoint or None, notes for the user)."""
+def openpcdet_batch_size(total, launcher, world_size, gpus_per_node):
+    """(the --batch_size to give OpenPCDet's train.py, frames per rank) for `total` frames per optimizer step over
+    all ranks of all nodes, as `--batch_size` counts in this project's pre-training (each rank: total / world size).
+
+    OpenPCDet's train.py divides its --batch_size by what its init_dist_<launcher> returns: the world size under
+    slurm, 1 without a launcher, but under pytorch (torchrun) torch.cuda.device_count(), the GPUs of one node. So
+    under pytorch it must be given frames per rank x GPUs per node (2 nodes x 8 GPUs, total 64: 32)."""
+    if launcher == "none":
+        return total, total
+    if world_size < 1 or total % world_size:
+        raise HandOffError(f"--batch_size {total} is the total over all {world_size} ranks and must be divisible "
+                           f"by it; use a multiple of {world_size}")
+    per_rank = total // world_size
+    if launcher == "slurm":
+        return total, per_rank
+    if launcher == "pytorch":
+        if gpus_per_node < 1:
+            raise HandOffError("--launcher pytorch: OpenPCDet's train.py divides --batch_size by "
+                               "torch.cuda.device_count(), which is 0 here; it trains on CUDA GPUs only")
+        return per_rank * gpus_per_node, per_rank
+    raise HandOffError(f"--launcher {launcher!r}: use none, pytorch or slurm")
+
+
+def launch_world_size(launcher, env):
+    """The number of ranks of a `launcher` run, from the environment its launcher sets (torchrun: WORLD_SIZE;
+    srun: SLURM_NTASKS); 1 without a launcher."""
+    if launcher == "none":
+        return 1
+    key, starter = {"pytorch": ("WORLD_SIZE", "torchrun (tools/scripts/dist_train.sh)"),
+                    "slurm": ("SLURM_NTASKS", "srun (tools/scripts/slurm_train.sh)")}.get(launcher, (None, None))
+    if key is None:
+        raise HandOffError(f"--launcher {launcher!r}: use none, pytorch or slurm")
+    try:
+        return int(env[key])
+    except (KeyError, ValueError):
+        raise HandOffError(f"--launcher {launcher}: {key} is {env.get(key, 'not set')!r}; start the run with "
+                           f"{starter}") from None
+
+
+def batch_flag_value(value, launcher, env, gpus_per_node):
+    """(--batch_size value for OpenPCDet's train.py, a note or None)."""
+    try:
+        total = int(value)
+    except ValueError:
+        raise HandOffError(f"--batch_size {value!r}: a whole number (the total over all ranks)") from None
+    world_size = launch_world_size(launcher, env)
+    if launcher == "pytorch" and gpus_per_node is None:
+        import torch
+
+        gpus_per_node = torch.cuda.device_count()
+    passed, per_rank = openpcdet_batch_size(total, launcher, world_size, gpus_per_node or 0)
+    if passed == total:
+        return str(total), None
+    return str(passed), (f"--batch_size {total} is the total over {world_size} ranks ({per_rank} per rank); "
+                         f"OpenPCDet's train.py and test.py divide their --batch_size by the {gpus_per_node} GPUs "
+                         f"of one node under --launcher pytorch, so they are given --batch_size {passed} (their "
+                         f"log's total_batch_size counts one node: {passed})")
+
+
+def openpcdet_argv(argv, cfg, cfg_file, tools_dir, env=None, gpus_per_node=None):
+    """(argv for OpenPCDet's train.py, pretrained checkpoint or None, notes for the user). `env` (default:
+    os.environ) and `gpus_per_node` (default: torch.cuda.device_count()) give the launch that --batch_size is
+    translated for."""
     items, rest = _split(argv)
+    launcher = dict(items).get("--launcher") or "none"
     out, notes, pretrained = [], [], None
     for flag, value in items:
         if flag in _DROPPED:
@@ -113,6 +181,9 @@ def openpcdet_argv(argv, cfg, cfg_file, tools_dir):
             continue
         if flag == "--cfg_file":
             value = _opc_cfg_path(cfg_file, tools_dir)
+        elif flag == "--batch_size" and value is not None:
+            value, note = batch_flag_value(value, launcher, os.environ if env is None else env, gpus_per_node)
+            notes += [note] if note else []
         elif flag == "--local-rank":
             flag = "--local_rank"
         elif flag in _PATH_FLAGS:
@@ -205,11 +276,12 @@ def build_parser():
         description="Fine-tune a stock OpenPCDet detector from a BEV-MAE checkpoint: the detector config and "
                     "every other flag go to OpenPCDet's own tools/train.py (its flags: --batch_size, --epochs, "
                     "--pretrained_model, --launcher, ...), run from its tools/ folder with the plugin registered. "
+                    "--batch_size is the total over all ranks of all nodes, as in pre-training. "
                     f"This project's {', '.join(_DROPPED)} are not passed on.")
     parser.add_argument("--cfg_file", type=str, required=True, help="detector config (OpenPCDet yaml)")
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
-    return parser
+    return add_version_flag(parser)
 
 
 def main(argv=None):

@@ -177,9 +177,11 @@ def _read_image_set(path):
     return [line.strip() for line in path.read_text().splitlines() if line.strip()] if path.is_file() else []
 
 
-def assign_splits(files, image_sets, split="auto"):
+def assign_splits(files, image_sets, split="auto", unlisted=None):
     """{file: split}: the given split, or (auto) the one whose ImageSets file already lists it, else the raw
-    folder's name (training / validation / testing), else train."""
+    folder's name (training / validation / testing), else `unlisted`. Without `unlisted`, files that neither
+    places raise ConversionError before anything is written: putting them in train would put Waymo's validation
+    segments into pre-training when the split lists are missing."""
     if split != "auto":
         return {f: split for f in files}
     listed = {}
@@ -191,8 +193,25 @@ def assign_splits(files, image_sets, split="auto"):
         name = sequence_name_of(f)
         folder = next((SPLIT_OF_FOLDER[p.lower()] for p in reversed(f.parent.parts) if p.lower() in SPLIT_OF_FOLDER),
                       None)
-        out[f] = listed.get(name) or folder or "train"
+        out[f] = listed.get(name) or folder or unlisted
+    unplaced = [f for f, s in out.items() if s is None]
+    if unplaced:
+        raise ConversionError(unplaced_message(unplaced, len(files), image_sets))
     return out
+
+
+def unplaced_message(unplaced, num_files, image_sets):
+    """Why files without a split are refused, and the three ways on."""
+    missing = [name for name in ("train.txt", "val.txt") if not (image_sets / name).is_file()]
+    lists = (f"{image_sets} has no {' or '.join(missing)}" if missing
+             else f"{image_sets}/train.txt and val.txt do not list them")
+    shown = ", ".join(f.name for f in unplaced[:3]) + (", ..." if len(unplaced) > 3 else "")
+    return (f"cannot tell train from val for {len(unplaced)} of {num_files} tfrecords ({shown}): {lists}, and "
+            "their folders are not named training / validation / testing. Putting them in train would put "
+            "Waymo's validation segments into pre-training. Copy OpenPCDet's split lists first (a fresh OpenPCDet "
+            f"clone has them): mkdir -p {image_sets} && cp ../OpenPCDet/data/waymo/ImageSets/train.txt "
+            f"../OpenPCDet/data/waymo/ImageSets/val.txt {image_sets}/ ; or give --raw the download's training/ "
+            "and validation/ folders; or pass --unlisted train (or val, test) to put these files in that split")
 
 
 def _update_image_sets(image_sets, split_of, done):
@@ -222,15 +241,16 @@ def _write_split_infos(out, processed_dir, image_sets, splits):
 
 
 def convert_tfrecords(raw, out, processed_tag=PROCESSED_TAG, workers=None, split="auto", verify_crc=True,
-                      progress=True, log=print):
-    """Convert every tfrecord under `raw` into `out`; returns a summary. Finished sequences are skipped."""
+                      progress=True, log=print, unlisted=None):
+    """Convert every tfrecord under `raw` into `out`; returns a summary. Finished sequences are skipped. Each file's
+    split: `assign_splits` (a file no list or folder places, without `unlisted`, stops it before any work)."""
     out = Path(out)
     files = find_tfrecords(raw)
     if not files:
         raise FileNotFoundError(f"no .tfrecord files under {raw}")
     processed_dir = out / processed_tag
     image_sets = out / "ImageSets"
-    split_of = assign_splits(files, image_sets, split)
+    split_of = assign_splits(files, image_sets, split, unlisted)
     processed_dir.mkdir(parents=True, exist_ok=True)
     todo = [f for f in files if not is_finished(processed_dir / sequence_name_of(f), sequence_name_of(f))]
     skipped = len(files) - len(todo)
