@@ -1,4 +1,5 @@
-# Set-up and the common jobs. `make demo` pre-trains on generated data; `make test` runs the tests.
+# Set-up and the common jobs. `make demo` pre-trains on generated data (on the GPU when torch sees one, else on the
+# CPU); `make test` runs the tests.
 # docs/install.md explains the switches below and lists the supported torch / CUDA / spconv combinations.
 PYTHON ?= python3
 VENV ?= .venv
@@ -9,19 +10,23 @@ PIP := $(PY) -m pip
 
 # TORCH: auto (keep a torch the virtualenv imports; else the CPU build without a GPU, PyPI's CUDA build with one),
 # keep (never install torch), cpu (the CPU build: from pip's own sources when they hold it, e.g. a wheel on disk,
-# else from PyTorch's CPU wheel index), cuda (PyPI's build). SPCONV_EXTRA: the spconv wheel, cpu or cuXXX.
+# else from PyTorch's CPU wheel index), cuda (PyPI's build). SPCONV_EXTRA: auto (the spconv wheel for the torch the
+# virtualenv ends up with, read from its torch.version.cuda once torch is installed: the table of docs/install.md,
+# in pcdet_bevmae/compat/spconv_wheels.py), or one by name: cpu, cu118, cu121, cu124, cu126.
 HAVE_GPU := $(shell command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1 && echo 1)
 ifeq ($(HAVE_GPU),1)
 TORCH_AUTO := cuda
-SPCONV_EXTRA ?= cu124
 else
 TORCH_AUTO := cpu
-SPCONV_EXTRA ?= cpu
 endif
+SPCONV_EXTRA ?= auto
 TORCH ?= auto
 TORCH_VERSION ?= 2.13.0
 TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
-SPCONV_WHEEL := $(if $(filter cpu,$(SPCONV_EXTRA)),spconv,spconv-$(SPCONV_EXTRA))
+# The extra and wheel the recipes install: the one named, or (auto) asked of the virtualenv's torch when they run.
+SPCONV_PICK = $(PY) pcdet_bevmae/compat/spconv_wheels.py
+SPCONV = $(if $(filter auto,$(SPCONV_EXTRA)),$$($(SPCONV_PICK) --extra),$(SPCONV_EXTRA))
+SPCONV_WHEEL = $(if $(filter auto,$(SPCONV_EXTRA)),$$($(SPCONV_PICK) --wheel),$(if $(filter cpu,$(SPCONV_EXTRA)),spconv,spconv-$(SPCONV_EXTRA)))
 # The install is redone when the choice changes: this file names it.
 INSTALL_CHOICE := $(VENV)/.choice-spconv-$(SPCONV_EXTRA)-torch-$(TORCH)
 
@@ -66,8 +71,9 @@ ft_probe = OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/probe.py --data $(FT_DATA)/
 	--val_data $(FT_DATA)/$(1) --finetune --seeds $(FT_SEEDS) $(FT_LR) --steps $(2)
 
 # OpenPCDet for the bridge's tests: an installed one (`python setup.py develop`) wins; otherwise this source
-# tree (Python sources only: tests/openpcdet_site stubs its compiled ops). In CI (CI=true) it must be there.
-OPENPCDET_SRC ?= ../shared/third_party/OpenPCDet
+# tree (Python sources only: tests/openpcdet_site stubs its compiled ops), by default the checkout next to this
+# repository that docs/finetuning.md clones. In CI (CI=true) it must be there: .ci/run names CI's copy.
+OPENPCDET_SRC ?= ../OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
@@ -84,11 +90,12 @@ $(VENV)/.installed: setup.py $(INSTALL_CHOICE)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
 	$(PIP) install -q --upgrade pip
 	sh tools/scripts/install_torch.sh "$(PY)" "$(TORCH)" "$(TORCH_AUTO)" "$(TORCH_VERSION)" "$(TORCH_CPU_INDEX)"
+	$(if $(filter auto,$(SPCONV_EXTRA)),$(SPCONV_PICK) --wheel,true)
 	@others="$$($(PIP) list 2>/dev/null | awk '{print tolower($$1)}' | grep -E '^spconv(-cu[0-9]+)?$$' \
-		| grep -vx '$(SPCONV_WHEEL)' || true)"; \
+		| grep -vx "$(SPCONV_WHEEL)" || true)"; \
 	if [ -n "$$others" ]; then echo "removing $$others $(SPCONV_WHEEL) (one spconv wheel at a time)"; \
 		$(PIP) uninstall -y -q $$others $(SPCONV_WHEEL) || exit 1; fi
-	$(PIP) install -q -e ".[$(SPCONV_EXTRA),test]"
+	$(PIP) install -q -e ".[$(SPCONV),test]"
 	touch $@
 
 # The real nuscenes-devkit for the info-builder tests. Its numpy<2 pin would downgrade numpy, so its
@@ -101,7 +108,7 @@ $(VENV)/.installed-test: $(VENV)/.installed
 venv install: $(VENV)/.installed
 
 $(VENV)/.installed-viz: $(VENV)/.installed
-	$(PIP) install -q -e ".[$(SPCONV_EXTRA),viz]"
+	$(PIP) install -q -e ".[$(SPCONV),viz]"
 	touch $@
 
 demo: $(VENV)/.installed-viz

@@ -111,7 +111,7 @@ def test_the_install_stamp_follows_the_chosen_spconv_wheel(venv):
     assert "pip install" not in make_dry(venv, "install", "SPCONV_EXTRA=cpu", "TORCH=auto")
     plan = make_dry(venv, "install", "SPCONV_EXTRA=cu121", "TORCH=auto")
     assert 'pip install -q -e ".[cu121,test]"' in plan
-    assert "grep -vx 'spconv-cu121'" in plan  # any other spconv wheel is removed first
+    assert 'grep -vx "spconv-cu121"' in plan  # any other spconv wheel is removed first
     plan = make_dry(venv, "install", "SPCONV_EXTRA=cu118", "TORCH=keep")
     assert 'pip install -q -e ".[cu118,test]"' in plan and '"keep"' in plan
 
@@ -167,5 +167,5 @@ def test_make_demo_with_another_extra_replaces_the_spconv_wheel(venv):
     lines = plan.splitlines()
     core = next(i for i, line in enumerate(lines) if '-e ".[cu121,test]"' in line)
     viz = next(i for i, line in enumerate(lines) if '-e ".[cu121,viz]"' in line)
-    removal = next(i for i, line in enumerate(lines) if "grep -vx 'spconv-cu121'" in line)
+    removal = next(i for i, line in enumerate(lines) if 'grep -vx "spconv-cu121"' in line)
     assert removal < core < viz and '.[cpu,' not in plan
