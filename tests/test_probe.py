@@ -286,3 +286,27 @@ def test_cached_held_out_features_are_not_the_labelled_frames_of_the_same_id(tin
     again_train, again_val = cached.features(model, key)  # now read back from the cache
     assert torch.equal(again_val, val_plain) and torch.equal(again_train, train_plain)
     shutil.rmtree(other)
+
+
+def test_the_frozen_probe_caps_its_frames_and_picks_a_device():
+    from argparse import Namespace
+
+    from pcdet_bevmae.probe.cli import FROZEN_TRAIN_FRAMES, FROZEN_VAL_FRAMES, frame_limits, pick_device
+
+    args = Namespace(train_frames=None, val_frames=None)
+    frame_limits(args, frozen=True)
+    assert (args.train_frames, args.val_frames) == (FROZEN_TRAIN_FRAMES, FROZEN_VAL_FRAMES) == (200, 100)
+    args = Namespace(train_frames="all", val_frames="7")
+    frame_limits(args, frozen=True)
+    assert (args.train_frames, args.val_frames) == (None, 7)
+    args = Namespace(train_frames="2,4", val_frames=None)           # the fine-tuning sweep: a list, every frame
+    frame_limits(args, frozen=False)
+    assert (args.train_frames, args.val_frames) == ("2,4", None)
+    for bad in ("2,4", "0", "x"):
+        with pytest.raises(SystemExit, match="--train_frames"):
+            frame_limits(Namespace(train_frames=bad, val_frames=None), frozen=True)
+    assert pick_device("cpu") == "cpu"
+    assert pick_device(None) == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(SystemExit, match="--device cuda: torch sees no GPU"):
+            pick_device("cuda")

@@ -11,9 +11,14 @@ import time
 from pathlib import Path
 
 from ..config import project_root
+from ..version import __version__
 from ..engine.checkpoint import CheckpointError
 from .features import ProbeError
 from .run import ProbeSetup, format_table, log, mean_and_std, paired_difference, run_encoder, summarize
+
+
+# The frozen probe's default frames: its BEV maps stay in memory (a Waymo map, 256 x 188 x 188 float32, is ~36 MB).
+FROZEN_TRAIN_FRAMES, FROZEN_VAL_FRAMES = 200, 100
 
 
 def build_parser():
@@ -26,8 +31,16 @@ def build_parser():
     which.add_argument("--random", action="store_true", help="probe a randomly initialised encoder")
     which.add_argument("--compare", default=None, metavar="CKPT", help="probe CKPT and random init side by side")
     parser.add_argument("--train_frames", default=None,
-                        help="frames training the head (default: all); with --finetune a list, e.g. 2,4,8,16,32")
-    parser.add_argument("--val_frames", type=int, default=None, help="held-out frames (default: all)")
+                        help=f"frames training the head, spread evenly (frozen probe: default {FROZEN_TRAIN_FRAMES}, "
+                             "'all' for every frame: a Waymo BEV map is ~36 MB in memory); with --finetune a list, "
+                             "e.g. 2,4,8,16,32 (default all)")
+    parser.add_argument("--val_frames", default=None,
+                        help=f"held-out frames, spread evenly (frozen probe: default {FROZEN_VAL_FRAMES}, 'all' for "
+                             "every frame; --finetune: default all)")
+    parser.add_argument("--device", default=None,
+                        help="where the frozen probe's encoder runs (default: cuda when torch sees a GPU, else cpu); "
+                             "the fine-tuning probe runs on the CPU")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--val_data", default=None,
                         help="take the held-out frames from every split of this DATA_PATH instead (e.g. scenes "
                              "generated with another seed); the head then trains on --data's train split")
@@ -101,13 +114,45 @@ def resolve_data(args, cfg, path=None):
     return resolve_data_path(path or args.data or cfg.DATA_CONFIG.DATA_PATH, project_root(args.cfg_file))
 
 
+def frame_limits(args, frozen):
+    """--train_frames / --val_frames: 'all' -> None (every frame); the frozen probe's caps when not given."""
+    def one(value, cap, name):
+        if value is None:
+            return cap if frozen else None
+        if str(value).lower() == "all":
+            return None
+        if frozen or name == "--val_frames":
+            try:
+                number = int(value)
+            except ValueError:
+                raise SystemExit(f"{name} {value!r}: one integer or 'all' (a list needs --finetune)")
+            if number < 1:
+                raise SystemExit(f"{name} {value!r}: at least 1")
+            return number
+        return value
+    args.train_frames = one(args.train_frames, FROZEN_TRAIN_FRAMES, "--train_frames")
+    args.val_frames = one(args.val_frames, FROZEN_VAL_FRAMES, "--val_frames")
+
+
+def pick_device(name):
+    import torch
+
+    if name is None:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit(f"--device {name}: torch sees no GPU here (torch {torch.__version__}); use --device cpu")
+    return name
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if "--report" in argv:
         return report_main(argv)
     args = build_parser().parse_args(argv)
-    if args.seeds < 1 or args.epochs < 1 or (args.val_frames is not None and args.val_frames < 1):
-        raise SystemExit("--seeds, --epochs and --val_frames must be positive")
+    if args.seeds < 1 or args.epochs < 1:
+        raise SystemExit("--seeds and --epochs must be positive")
+    frame_limits(args, frozen=not (args.finetune or args.variant))
+    args.device = pick_device(args.device)
     cfg = load_cfg(args)
     seeds = list(range(args.seed, args.seed + args.seeds))
     if args.diagnose:
@@ -119,11 +164,6 @@ def main(argv=None):
 
 def frozen_main(args, cfg, seeds):
     """The frozen probe (run.py): features once per encoder, a head per seed."""
-    if args.train_frames is not None:
-        try:
-            args.train_frames = int(args.train_frames)
-        except ValueError:
-            raise SystemExit(f"--train_frames {args.train_frames!r}: one integer (a list needs --finetune)")
     start = time.time()
     try:
         if args.val_data:

@@ -116,13 +116,17 @@ class ProbeSetup:
         else:
             key = f"random-seed{seed}"
         key += "-" + config_digest(self.cfg.MODEL, self.data_cfg)
-        return freeze(model), key
+        return freeze(model).to(self.device), key
+
+    @property
+    def device(self):
+        return getattr(self.opts, "device", None) or "cpu"
 
     def features(self, model, key):
         start = time.time()
         modules = encoder_modules(model)
-        train = extract_features(modules, self.train, self.opts.cache_dir, key)
-        val = extract_features(modules, self.val, self.opts.cache_dir, key)
+        train = extract_features(modules, self.train, self.opts.cache_dir, key, device=self.device)
+        val = extract_features(modules, self.val, self.opts.cache_dir, key, device=self.device)
         self.feature_seconds += time.time() - start
         if train.shape[-2:] != (self.grid.height, self.grid.width):
             self.fit_grid(tuple(train.shape[-2:]))
