@@ -174,3 +174,11 @@ def test_one_init_alone_prints_its_scores_per_rate_and_pairs_nothing(tmp_path):
     arms = {("random", 1e-3): [0.45, 0.5, 0.5], ("random", 2e-3): [0.3, 0.3, 0.6]}
     table, merged = report_runs([grid_file(tmp_path / "r.json", arms)])
     assert "0.483" in table and "0.400" in table and "chosen" not in table and merged["summary"] == {}
+
+
+def test_run_files_keep_data_paths_inside_the_checkout_relative(tmp_path):
+    from pcdet_bevmae.config import CHECKOUT_ROOT
+    from pcdet_bevmae.probe.study import portable_path
+
+    assert portable_path(CHECKOUT_ROOT / "data" / "finetune" / "test5") == "data/finetune/test5"
+    assert portable_path(tmp_path / "scenes") == str((tmp_path / "scenes").resolve())

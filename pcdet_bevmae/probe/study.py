@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import CHECKOUT_ROOT
 from .features import ProbeError, file_sha256, list_digest
 from .finetune import Samples, build_encoder, finetune_once, mean_interval, paired_interval
 from .run import ProbeSetup, log
@@ -191,9 +192,18 @@ def sweep_provenance(setup, data_path, ckpt, opts):
     of their frame lists."""
     first = next(iter(setup.setups.values()))
     labelled = [first.train.frame_id(k) for k in range(len(first.train))]
-    return {"ckpt_sha256": file_sha256(ckpt) if ckpt else None, "labelled_data": str(Path(data_path).resolve()),
-            "held_out_data": str(Path(opts.val_data or data_path).resolve()),
+    return {"ckpt_sha256": file_sha256(ckpt) if ckpt else None, "labelled_data": portable_path(data_path),
+            "held_out_data": portable_path(opts.val_data or data_path),
             "labelled_frames_digest": list_digest(labelled), "held_out_frames_digest": list_digest(setup.val_ids)}
+
+
+def portable_path(path):
+    """A data path as run files keep it: relative to the checkout when inside it, else absolute."""
+    resolved = Path(path).resolve()
+    try:
+        return str(resolved.relative_to(CHECKOUT_ROOT.resolve()))
+    except ValueError:
+        return str(resolved)
 
 
 def write_json(path, payload):
