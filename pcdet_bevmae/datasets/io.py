@@ -1,4 +1,5 @@
 """Reading scan files, with errors that name the file and what is wrong with it."""
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -34,3 +35,12 @@ def load_scan(path, num_columns):
     if len(points) == 0:
         raise BadSampleError(path, "no points")
     return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def file_sha256(path):
+    """SHA-256 (hex) of a file's bytes, read in blocks."""
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return sha.hexdigest()

@@ -207,7 +207,7 @@ def count_boxes(infos, xy_limit=None, min_points=0):
     return dict(sorted(counts.items()))
 
 
-def sha256_of(path):
+def sha256_of(path):  # its own (datasets.io.file_sha256 is the package's): tools/split_scene.py runs this file alone
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

@@ -27,6 +27,7 @@ import torch
 
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
+from ..datasets.io import file_sha256
 from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS
 from ..engine.trainer import load_data_to_device
 from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
@@ -269,19 +270,7 @@ def encode_frame(modules, sample, device="cpu"):
 
 
 def file_digest(path):
-    sha = hashlib.sha1()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            sha.update(block)
-    return sha.hexdigest()[:16]
-
-
-def file_sha256(path):
-    sha = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            sha.update(block)
-    return sha.hexdigest()
+    return file_sha256(path)[:16]
 
 
 def list_digest(items):
