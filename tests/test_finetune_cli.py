@@ -140,3 +140,11 @@ def test_evaluation_passes_the_batch_the_same_way(tmp_path):
                               env={"WORLD_SIZE": "16"}, gpus_per_node=8, notes=notes)
     assert out == ["--launcher", "pytorch", "--batch_size", "64", "--eval_all"] and len(notes) == 1
     assert openpcdet_test_argv(["--batch_size=4"], tools, env={}, gpus_per_node=0) == ["--batch_size", "4"]
+
+
+def test_the_preemption_flags_stay_with_our_pre_training(tmp_path):
+    out, _, notes = hand_off_argv(tmp_path, ["--ckpt_save_iters", "500", "--ckpt_save_minutes=30",
+                                             "--stop_signals", "SIGTERM,SIGUSR1", "--epochs", "3"], {})
+    assert out == ["--cfg_file", "cfgs/waymo_models/centerpoint.yaml", "--epochs", "3"]
+    assert [n.split(" is not passed on")[0] for n in notes] == ["--ckpt_save_iters", "--ckpt_save_minutes",
+                                                               "--stop_signals"]

@@ -8,8 +8,8 @@ loud failure when an encoder weight would keep its initial value, unless `MODEL.
 OpenPCDet's train.py runs as OpenPCDet runs it: from its tools/ folder (found next to the `pcdet` package, or
 at $OPENPCDET_ROOT/tools), so `_BASE_CONFIG_: cfgs/dataset_configs/...` in detector configs resolves there and
 the output goes to OpenPCDet/output/<group>/<tag>/<extra_tag>. Paths on our command line are made absolute
-first. Flags only our pre-training has (--output_dir, --seed, --no_progress, --dist_timeout) are dropped with a
-note; `--local-rank` becomes `--local_rank`. `--batch_size` means what it means in pre-training, the total over
+first. Flags only our pre-training has (--output_dir, --seed, --no_progress, --dist_timeout, the preemption
+flags) are dropped with a note; `--local-rank` becomes `--local_rank`. `--batch_size` means what it means in pre-training, the total over
 all ranks of all nodes: OpenPCDet's train.py divides its own by the GPUs of one node under `--launcher pytorch`,
 so the hand-off passes it the value that gives the same frames per rank (`openpcdet_batch_size`). During the run
 torch's weights-only unpickler accepts numpy scalars, which OpenPCDet's own checkpoints contain (torch>=2.6
@@ -29,12 +29,15 @@ from . import spconv_cpu
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
                 "--launcher", "--tcp_port", "--seed", "--local_rank", "--local-rank", "--max_ckpt_save_num",
-                "--output_dir", "--dist_timeout"}
+                "--output_dir", "--dist_timeout", "--ckpt_save_iters", "--ckpt_save_minutes", "--stop_signals"}
 _DROPPED = {"--output_dir": "OpenPCDet writes to OpenPCDet/output/<group>/<cfg>/<extra_tag>",
             "--seed": "OpenPCDet seeds with --fix_random_seed (666 + rank)",
             "--no_progress": "OpenPCDet's train.py has no such flag",
             "--dist_timeout": "OpenPCDet's train.py has no such flag; its process group keeps torch's default "
-                              "timeout"}
+                              "timeout",
+            "--ckpt_save_iters": "OpenPCDet's train.py writes checkpoints at epoch ends only (docs/preemption.md)",
+            "--ckpt_save_minutes": "OpenPCDet's train.py writes checkpoints at epoch ends only (docs/preemption.md)",
+            "--stop_signals": "OpenPCDet's train.py handles no stop signal (docs/preemption.md)"}
 _PATH_FLAGS = ("--ckpt", "--pretrained_model")
 
 

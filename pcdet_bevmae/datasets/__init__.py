@@ -2,9 +2,7 @@
 beside CombinedDataset, which combines them) and the pre-training DataLoader."""
 from functools import partial
 
-import numpy as np
-import torch
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import DataLoader
 
 from ..config import ConfigError
 from .dataset import BadSampleError, PretrainDataset, collate_batch
@@ -13,23 +11,10 @@ from .folder import FolderDataset
 from .kitti import KittiDataset
 from .nuscenes import NuScenesDataset
 from .registry import READERS, resolve_data_path
+from .sampler import EpochDistributedSampler, worker_init
 from .waymo import WaymoDataset
 
 __all__ = {**READERS, "CombinedDataset": CombinedDataset}
-
-
-class EpochDistributedSampler(DistributedSampler):
-    """DistributedSampler that yields (epoch, index), so each sample's random draws know the epoch even in
-    persistent workers."""
-
-    def __iter__(self):
-        epoch = self.epoch
-        return ((epoch, index) for index in super().__iter__())
-
-
-def _worker_init(worker_id, seed):
-    np.random.seed(seed + worker_id)
-    torch.manual_seed(seed + worker_id)
 
 
 def build_dataset(dataset_cfg, class_names, training=True, logger=None, root_dir=None):
@@ -42,7 +27,9 @@ def build_dataset(dataset_cfg, class_names, training=True, logger=None, root_dir
 
 
 def build_dataloader(dataset_cfg, class_names, batch_size, dist=False, workers=4, training=True, seed=0,
-                     logger=None, root_dir=None, rank=0, world_size=1, pin_memory=False):
+                     logger=None, root_dir=None, rank=0, world_size=1, pin_memory=False, ignore_signals=()):
+    """(dataset, loader, sampler); `ignore_signals`: signals the DataLoader workers ignore (tools/train.py's stop
+    signals, which its main process handles)."""
     dataset = build_dataset(dataset_cfg, class_names, training=training, logger=logger, root_dir=root_dir)
     dataset.seed = seed
     sampler = EpochDistributedSampler(dataset, num_replicas=world_size, rank=rank, shuffle=training, seed=seed,
@@ -51,6 +38,6 @@ def build_dataloader(dataset_cfg, class_names, batch_size, dist=False, workers=4
         dataset, batch_size=batch_size, sampler=sampler, num_workers=workers, pin_memory=pin_memory,
         collate_fn=collate_batch, drop_last=False, timeout=0,
         persistent_workers=workers > 0, prefetch_factor=2 if workers > 0 else None,
-        worker_init_fn=partial(_worker_init, seed=seed),
+        worker_init_fn=partial(worker_init, seed=seed, ignore_signals=tuple(ignore_signals)),
     )
     return dataset, loader, sampler

@@ -21,6 +21,7 @@ from .weights import apply_plan, plan_transfer, spconv_weight_keys, unwrap_model
 
 _LOG = logging.getLogger(__name__)
 _EPOCH_FILE = re.compile(r"^checkpoint_epoch_(\d+)\.pth$")
+_ITER_FILE = re.compile(r"^checkpoint_iter_(\d+)\.pth$")   # inside an epoch, after iteration <N> of the run
 
 
 class CheckpointError(RuntimeError):
@@ -99,14 +100,14 @@ def save_checkpoint(state, filename):
         os.close(dir_fd)
 
 
-def _epoch_files(ckpt_dir):
+def _numbered_files(ckpt_dir, pattern):
     try:
         names = os.listdir(ckpt_dir)
     except FileNotFoundError:
         return []
     found = []
     for name in names:
-        match = _EPOCH_FILE.match(name)
+        match = pattern.match(name)
         path = os.path.join(ckpt_dir, name)
         if match and os.path.isfile(path):
             found.append((int(match.group(1)), os.path.getmtime(path), path))
@@ -115,7 +116,31 @@ def _epoch_files(ckpt_dir):
 
 def checkpoint_files(ckpt_dir):
     """Paths of the checkpoint_epoch_<N>.pth files, newest (highest N, then latest mtime) first."""
-    return [path for _, _, path in _epoch_files(ckpt_dir)]
+    return [path for _, _, path in _numbered_files(ckpt_dir, _EPOCH_FILE)]
+
+
+def mid_epoch_files(ckpt_dir):
+    """Paths of the checkpoint_iter_<N>.pth files (written inside an epoch after iteration N of the run, N the
+    `it` they hold), highest N first."""
+    return [path for _, _, path in _numbered_files(ckpt_dir, _ITER_FILE)]
+
+
+def mid_epoch_path(ckpt_dir, it):
+    return os.path.join(os.fspath(ckpt_dir), f"checkpoint_iter_{int(it)}.pth")
+
+
+def prune_mid_epoch(ckpt_dir, max_keep, up_to_it=None):
+    """Delete the mid-epoch files beyond the `max_keep` newest, and with `up_to_it` those of iteration <= it
+    (superseded by the epoch checkpoint written there). Returns the deleted paths."""
+    removed = []
+    for newer, (it, _, path) in enumerate(_numbered_files(ckpt_dir, _ITER_FILE)):
+        if newer >= max_keep or (up_to_it is not None and it <= up_to_it):
+            try:
+                os.remove(path)
+                removed.append(path)
+            except FileNotFoundError:
+                pass
+    return removed
 
 
 def prune_checkpoints(ckpt_dir, max_keep):
@@ -195,16 +220,27 @@ def load_checkpoint(filename, map_location="cpu"):
     return state
 
 
-def find_resume_checkpoint(ckpt_dir, logger=None):
-    """(path, state) of the newest checkpoint_epoch_<N>.pth in `ckpt_dir` that loads (highest N, then latest
-    mtime), else (None, None); unreadable files are skipped with a warning."""
-    logger = logger or _LOG
-    for path in checkpoint_files(ckpt_dir):
+def _newest_loadable(paths, logger):
+    for path in paths:
         try:
             return path, load_checkpoint(path)
         except (CheckpointError, OSError) as e:
             logger.warning("Skipping checkpoint that does not load: %s", e)
     return None, None
+
+
+def find_resume_checkpoint(ckpt_dir, logger=None):
+    """(path, state) of the checkpoint of `ckpt_dir` furthest on that loads, else (None, None): the newest
+    checkpoint_epoch_<N>.pth that loads (highest N, then latest mtime) or the newest checkpoint_iter_<N>.pth
+    that loads, whichever holds the later iteration (`it`; the epoch file on a tie). Unreadable files are
+    skipped with a warning."""
+    logger = logger or _LOG
+    epoch_path, epoch_state = _newest_loadable(checkpoint_files(ckpt_dir), logger)
+    iter_path, iter_state = _newest_loadable(mid_epoch_files(ckpt_dir), logger)
+    if iter_state is not None and (epoch_state is None or int(iter_state.get("it") or 0) >
+                                   int(epoch_state.get("it") or 0)):
+        return iter_path, iter_state
+    return epoch_path, epoch_state
 
 
 def load_model_state(model, state_dict, strict=True, logger=None):

@@ -69,12 +69,27 @@ def flagged_ranks(flag, device):
 
     Every decision that changes what the ranks do next (skip a step, stop the run) goes through this, so all
     ranks take it together and the collectives that follow still pair up."""
+    return flags_by_rank([flag], device)[0]
+
+
+def flags_by_rank(flags, device):
+    """For each of several flags, the ranks on which it is true: one all-reduce for all of them."""
     if not is_distributed():
-        return [0] if flag else []
-    votes = torch.zeros(dist.get_world_size(), dtype=torch.float32, device=device)
-    votes[dist.get_rank()] = float(bool(flag))
+        return [[0] if flag else [] for flag in flags]
+    votes = torch.zeros(len(flags), dist.get_world_size(), dtype=torch.float32, device=device)
+    votes[:, dist.get_rank()] = torch.tensor([float(bool(f)) for f in flags], device=device)
     dist.all_reduce(votes)
-    return [rank for rank, vote in enumerate(votes.tolist()) if vote > 0]
+    return [[rank for rank, vote in enumerate(row) if vote > 0] for row in votes.tolist()]
+
+
+def barrier():
+    """Every rank waits here for all the others (nothing without distribution)."""
+    if not is_distributed():
+        return
+    if dist.get_backend() == "nccl":
+        dist.barrier(device_ids=[torch.cuda.current_device()])
+    else:
+        dist.barrier()
 
 
 def sum_over_ranks(values, device):
@@ -88,7 +103,7 @@ def sum_over_ranks(values, device):
 
 def gather_objects(obj):
     """[obj of rank 0, obj of rank 1, ...] on every rank ([obj] without distribution). For rare paths only
-    (an error message), as it pickles."""
+    (an error message, a checkpoint's random states), as it pickles."""
     if not is_distributed():
         return [obj]
     out = [None] * dist.get_world_size()

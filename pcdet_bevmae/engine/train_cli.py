@@ -2,6 +2,7 @@
 
 `main` runs four steps: the config (a detector config is handed to OpenPCDet), the run's set-up (ranks, output
 folders, logger, device), the build (loader, model, optimizer, GradScaler), then the resume and the schedules.
+A stop signal ends the run with a checkpoint and exit code 75, "restart me" (preemption.py, docs/preemption.md).
 """
 import argparse
 import datetime
@@ -24,9 +25,12 @@ from ..models.amp import keep_input_layer_fp32, training_amp
 from ..models.sync_bn import convert_sync_batchnorm
 from ..schema import load_config, validate_config
 from ..transfer.load import load_pretrained
+from ..version import add_version_flag
 from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state
 from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
+from .midepoch import Position
 from .optimization import build_optimizer, build_scheduler
+from .preemption import RESTART_EXIT_CODE, Keeper, Preempted, StopSignals, add_flags, parse_signals
 from .trainer import TrainingError, train_model
 
 
@@ -57,9 +61,10 @@ def build_parser():
     parser.add_argument("--output_dir", type=str, default=None, help="default: <project root>/output/<group>/<cfg>/<extra_tag>, the project root "
                         "being the folder that holds the config's cfgs/ tree (else the working directory)")
     parser.add_argument("--no_progress", action="store_true", help="no tqdm bar (log lines only)")
+    add_flags(parser)
     parser.add_argument("--set", dest="set_cfgs", default=None, nargs=argparse.REMAINDER,
                         help="override config keys: --set A.B 1 C.D '[1, 2]' (must come last)")
-    return parser
+    return add_version_flag(parser)
 
 
 def cfg_group_and_tag(cfg_file):
@@ -111,6 +116,12 @@ def load_training_config(parser, argv):
         check_data(cfg.DATA_CONFIG, root_dir=project_root(args.cfg_file), class_names=cfg.CLASS_NAMES)
     except ConfigError as err:
         raise SystemExit(f"config error in {args.cfg_file}: {err}")
+    try:
+        args.stop_signals = parse_signals(args.stop_signals)
+    except ValueError as err:
+        parser.error(str(err))
+    if args.ckpt_save_iters < 0 or args.ckpt_save_minutes < 0 or args.max_ckpt_save_num < 1:
+        parser.error("--ckpt_save_iters and --ckpt_save_minutes must be >= 0, --max_ckpt_save_num >= 1")
     return args, cfg
 
 
@@ -187,7 +198,7 @@ def build(args, run):
     dataset, loader, sampler = build_dataloader(
         cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=run.batch_per_rank, workers=args.workers, training=True,
         seed=args.seed, logger=logger, root_dir=project_root(args.cfg_file), rank=run.rank,
-        world_size=run.world_size, pin_memory=device.type == "cuda")
+        world_size=run.world_size, pin_memory=device.type == "cuda", ignore_signals=args.stop_signals)
     model = build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
     if args.sync_bn and run.world_size > 1:
         model = convert_sync_batchnorm(model, device)
@@ -204,8 +215,9 @@ def build(args, run):
 
 
 def resume(args, run, model, optimizer, scaler=None):
-    """(start epoch, start iteration): the pre-trained weights, then the checkpoint of --ckpt or the newest
-    readable one of the run's ckpt/ folder, if any (weights, optimizer and, with fp16 AMP, GradScaler state)."""
+    """(start epoch, start iteration, mid-epoch position or None): the pre-trained weights, then the checkpoint of
+    --ckpt or the one of the run's ckpt/ folder furthest on that loads, if any (weights, optimizer and, with fp16
+    AMP, GradScaler state; a mid-epoch checkpoint's place in its epoch, midepoch.Position)."""
     if args.pretrained_model:
         load_pretrained(model, args.pretrained_model, policy="report", prefixes=None, logger=run.logger)
     if args.ckpt:
@@ -213,7 +225,7 @@ def resume(args, run, model, optimizer, scaler=None):
     else:
         path, state = find_resume_checkpoint(run.ckpt_dir, logger=run.logger)
     if state is None:
-        return 0, 0
+        return 0, 0, None
     load_model_state(model, state["model_state"], strict=True, logger=run.logger)
     if state.get("optimizer_state") is not None:
         optimizer.load_state_dict(state["optimizer_state"])
@@ -223,8 +235,10 @@ def resume(args, run, model, optimizer, scaler=None):
         run.logger.warning(f"{path} holds no GradScaler state: the loss scale starts again from "
                            "OPTIMIZATION.LOSS_SCALE_FP16")
     start_epoch, start_iter = int(state.get("epoch", 0)), int(state.get("it", 0))
-    run.logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter})")
-    return start_epoch, start_iter
+    position = Position.of(state)
+    inside = f", {position.state['epoch_iter']} iterations into epoch {start_epoch + 1}" if position else ""
+    run.logger.info(f"resumed from {path} (epoch {start_epoch}, iteration {start_iter}{inside})")
+    return start_epoch, start_iter, position
 
 
 def wrap_distributed(model, device):
@@ -234,8 +248,10 @@ def wrap_distributed(model, device):
     return model
 
 
-def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter):
-    """The schedules from the start epoch on, the training, and its summary. Returns the per-epoch mean losses."""
+def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter, position=None,
+          signals=None):
+    """The schedules from the start epoch on, the training, and its summary. Returns the per-epoch mean losses.
+    A stop signal (`signals`, preemption.StopSignals) ends it with a checkpoint and SystemExit(75)."""
     cfg, logger, optim_cfg = run.cfg, run.logger, run.cfg.OPTIMIZATION
     scheduler, warmup = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=run.epochs,
                                         last_epoch=start_epoch - 1, optim_cfg=optim_cfg)
@@ -253,13 +269,21 @@ def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, sta
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
             max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", DATA_DEFAULTS["MAX_BAD_SAMPLE_FRACTION"]),
             show_bar=not args.no_progress,
-            warmup=warmup, amp_dtype=run.amp_dtype, picture=picture, cfg=cfg)
-    except TrainingError as err:   # raised on every rank together; said once
+            warmup=warmup, amp_dtype=run.amp_dtype, picture=picture, cfg=cfg, position=position,
+            keeper=Keeper(signals, args.ckpt_save_iters, 60 * args.ckpt_save_minutes, args.max_ckpt_save_num))
+    except (TrainingError, Preempted) as err:   # raised on every rank together; said once
+        stopped = isinstance(err, Preempted)
+        if stopped and signals is not None:
+            signals.ignore()
         if run.rank == 0:
-            logger.error(f"training stopped: {err}")
+            (logger.warning if stopped else logger.error)(
+                f"{err}; exit {RESTART_EXIT_CODE}: run the same command again to resume" if stopped
+                else f"training stopped: {err}")
+            if run.tb_log is not None:
+                run.tb_log.close()
         if is_distributed():
             torch.distributed.destroy_process_group()
-        raise SystemExit(1)
+        raise SystemExit(RESTART_EXIT_CODE if stopped else 1)
     finish(run, model, epoch_means, first_loss, stats)
     return epoch_means
 
@@ -291,9 +315,15 @@ def main(argv=None):
     args, cfg = load_training_config(build_parser(), argv)
     run = set_up(args, cfg)
     _, loader, sampler, model, optimizer, scaler = build(args, run)
-    start_epoch, start_iter = resume(args, run, model, optimizer, scaler)
+    start_epoch, start_iter, position = resume(args, run, model, optimizer, scaler)
     model = wrap_distributed(model, run.device)
-    return train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter)
+    # From here on a stop signal is noted and acted on after the iteration; before, it ends the process as it
+    # always did (nothing to save yet, and a rank stuck joining the others still dies on a launcher's SIGTERM).
+    signals = StopSignals(args.stop_signals).install()
+    epoch_means = train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, start_iter, position,
+                        signals)
+    signals.uninstall()
+    return epoch_means
 
 
 if __name__ == "__main__":

@@ -1,20 +1,25 @@
 """The pre-training loop: OpenPCDet's per-iteration order, checkpoints every interval, resumable.
 
 Every decision that changes what a rank does next is taken by all ranks together (`dist.flagged_ranks`): a
-failed batch, a non-finite loss, too many bad scans. One rank skipping a step or stopping while the others
-enter the gradient all-reduce would pair the following collectives wrongly and hang the job.
+failed batch, a non-finite loss, too many bad scans, a stop signal (`preemption.Keeper`). One rank skipping a
+step or stopping while the others enter the gradient all-reduce would pair the following collectives wrongly and
+hang the job. Checkpoints inside an epoch and the resume from one: `midepoch.py`.
 """
 import math
 from contextlib import nullcontext
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 import tqdm
 
-from .checkpoint import checkpoint_state, prune_checkpoints, save_checkpoint
-from .dist import flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from .checkpoint import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
+from .dist import barrier, flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from .midepoch import EpochProgress
 from .optimization import current_lr, scheduler_for_epoch
+from .preemption import Keeper, Preempted
 
 MAX_NONFINITE_IN_A_ROW = 5
 _HOST_KEYS = {"frame_id", "metadata", "bad_samples", "batch_size"}
@@ -131,49 +136,61 @@ def _log_step(bar, tb_log, picture, optimizer, loss_value, grad_norm, tb_dict, i
         picture.write(tb_log, it)
 
 
+def _train_step(model, optimizer, batch, scheduler, optim_cfg, device, it, epoch, scaler, stats, logger, autocast,
+                picture):
+    """One iteration's step; (loss, gradient norm, tb_dict), or None when a non-finite loss on some rank skips it
+    on every rank."""
+    scheduler.step(it, epoch)
+    batch = load_data_to_device(batch, device)
+    optimizer.zero_grad(set_to_none=True)
+    capture = picture.capture(model, it + 1) if picture is not None else nullcontext()
+    with autocast, capture:
+        ret_dict, tb_dict, _ = model(batch)
+        loss = ret_dict["loss"].mean()
+    bad_ranks = flagged_ranks(not bool(torch.isfinite(loss)), device)
+    if bad_ranks:
+        _skip_step(stats, logger, epoch, it, bad_ranks)
+        return None
+    grad_norm = _optimizer_step(model, optimizer, loss, scaler, optim_cfg.GRAD_NORM_CLIP)
+    stats["steps"] += 1
+    stats["in_a_row"] = 0
+    return loss.item(), grad_norm, tb_dict
+
+
 def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accumulated_iter, epoch, rank,
-                    tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None, picture=None):
+                    tb_log, logger, scaler, bad_monitor, show_bar=True, amp_dtype=None, stats=None, picture=None,
+                    progress=None):
     """One epoch; `accumulated_iter` counts loader iterations (skipped steps included), so the schedule and
     the resume point stay those of the epoch. `picture` (viz.training_picture.TrainingPicture) writes rank 0's
-    BEV pictures."""
+    BEV pictures. `progress` (midepoch.EpochProgress) holds a resumed epoch's start and its losses so far, and
+    votes after each iteration (mid-epoch checkpoints, stop signals: it raises preemption.Preempted)."""
     model.train()
     device_type = torch.device(device).type
     autocast = torch.autocast(device_type, dtype=amp_dtype) if amp_dtype is not None else nullcontext()
     picture = picture if rank == 0 else None
     stats = stats if stats is not None else {"steps": 0, "skipped": [], "in_a_row": 0}
-    losses = []
+    losses = progress.losses if progress is not None else []
     bar = tqdm.tqdm(total=len(loader), desc=f"epoch {epoch}", leave=True, dynamic_ncols=True,
                     disable=(rank != 0 or not show_bar))
     iterator = iter(loader)
+    if progress is not None:
+        progress.started()
     while True:
         batch, error = _next_batch(iterator)
         _stop_on_data_error(error, device, epoch, accumulated_iter)
         if batch is None:
             break
         bad_monitor.update(batch)
-        scheduler.step(accumulated_iter, epoch)
-        batch = load_data_to_device(batch, device)
-        optimizer.zero_grad(set_to_none=True)
-        capture = picture.capture(model, accumulated_iter + 1) if picture is not None else nullcontext()
-        with autocast, capture:
-            ret_dict, tb_dict, _ = model(batch)
-            loss = ret_dict["loss"].mean()
-        bad_ranks = flagged_ranks(not bool(torch.isfinite(loss)), device)
-        if bad_ranks:
-            _skip_step(stats, logger, epoch, accumulated_iter, bad_ranks)
-            accumulated_iter += 1
-            bar.update()
-            continue
-        grad_norm = _optimizer_step(model, optimizer, loss, scaler, optim_cfg.GRAD_NORM_CLIP)
-        stats["steps"] += 1
-        stats["in_a_row"] = 0
+        step = _train_step(model, optimizer, batch, scheduler, optim_cfg, device, accumulated_iter, epoch, scaler,
+                           stats, logger, autocast, picture)
         accumulated_iter += 1
-
-        loss_value = loss.item()
-        losses.append(loss_value)
-        if rank == 0:
-            _log_step(bar, tb_log, picture, optimizer, loss_value, grad_norm, tb_dict, accumulated_iter)
+        if step is not None:
+            losses.append(step[0])
+            if rank == 0:
+                _log_step(bar, tb_log, picture, optimizer, step[0], step[1], step[2], accumulated_iter)
         bar.update()
+        if progress is not None:
+            progress.after_iteration(accumulated_iter)
     bar.close()
     if rank == 0 and tb_log is not None:
         tb_log.add_scalar("train/bad_samples", len(bad_monitor.bad), accumulated_iter)
@@ -181,40 +198,79 @@ def train_one_epoch(model, optimizer, loader, scheduler, optim_cfg, device, accu
     return accumulated_iter, losses
 
 
+@dataclass
+class _Run:
+    """What the checkpoints inside an epoch read (midepoch.EpochProgress)."""
+    model: Any
+    optimizer: Any
+    scaler: Any
+    cfg: Any
+    loader: Any
+    sampler: Any
+    device: Any
+    rank: int
+    world_size: int
+    logger: Any
+    bad_monitor: Any
+    stats: dict
+    ckpt_dir: Path
+
+
+def _end_of_epoch(run, epoch, total_epochs, losses, accumulated_iter, saves, max_ckpt_save_num):
+    """The epoch's check, log line and checkpoint (rank 0 writes it); returns the epoch's mean loss."""
+    run.bad_monitor.check(epoch)
+    mean = float(np.mean(losses)) if losses else math.nan
+    if run.rank != 0:
+        return mean
+    bad = run.bad_monitor
+    run.logger.info(f"epoch {epoch + 1}/{total_epochs}: mean loss {mean:.4f} over {len(losses)} iterations, "
+                    f"first {losses[0] if losses else math.nan:.4f}, last {losses[-1] if losses else math.nan:.4f}"
+                    f", bad samples {len(bad.bad)}, NaN / inf points dropped {bad.nonfinite_points}")
+    if saves:
+        prune_checkpoints(run.ckpt_dir, max_ckpt_save_num)
+        path = run.ckpt_dir / f"checkpoint_epoch_{epoch + 1}.pth"
+        save_checkpoint(checkpoint_state(run.model, run.optimizer, epoch + 1, accumulated_iter, cfg=run.cfg,
+                                         scaler=run.scaler), path)
+        prune_mid_epoch(run.ckpt_dir, max_ckpt_save_num, up_to_it=accumulated_iter)
+        run.logger.info(f"saved {path}")
+    return mean
+
+
 def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device, start_epoch, total_epochs,
                 start_iter, rank, tb_log, ckpt_dir, logger, ckpt_save_interval=1, max_ckpt_save_num=30,
-                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None, picture=None, cfg=None):
+                scaler=None, max_bad_fraction=0.1, show_bar=True, warmup=None, amp_dtype=None, picture=None, cfg=None,
+                keeper=None, position=None):
     """Returns the mean loss of each epoch trained in this call, the loss of its first iteration, and
     {"steps": optimizer steps taken, "skipped": iterations skipped for a non-finite loss}.
 
     `warmup` (OpenPCDet's lr_warmup_scheduler) replaces `scheduler` while epoch < OPTIMIZATION.WARMUP_EPOCH;
-    `cfg`, the resolved config, is stored in every checkpoint (with its feature list and the encoder class)."""
-    accumulated_iter = start_iter
-    bad_monitor = BadSampleMonitor(max_bad_fraction, logger, device)
-    epoch_means, first_loss = [], math.nan
-    stats = {"steps": 0, "skipped": [], "in_a_row": 0}
-    ckpt_dir = Path(ckpt_dir)
+    `cfg`, the resolved config, is stored in every checkpoint (with its feature list and the encoder class).
+    `keeper` (preemption.Keeper): checkpoints inside an epoch and stop signals, which raise preemption.Preempted
+    once the checkpoint is written; `position` (midepoch.Position): a mid-epoch checkpoint's place, resumed."""
+    keeper = keeper if keeper is not None else Keeper(max_keep=max_ckpt_save_num)
+    world_size = torch.distributed.get_world_size() if is_distributed() else 1
+    run = _Run(model, optimizer, scaler, cfg, loader, sampler, device, rank, world_size, logger,
+               BadSampleMonitor(max_bad_fraction, logger, device), {"steps": 0, "skipped": [], "in_a_row": 0},
+               Path(ckpt_dir))
+    accumulated_iter, epoch_means, first_loss = start_iter, [], math.nan
     for epoch in range(start_epoch, total_epochs):
         sampler.set_epoch(epoch)
-        bad_monitor.reset()
+        run.bad_monitor.reset()
+        saves = (epoch + 1) % ckpt_save_interval == 0 or epoch + 1 == total_epochs
+        resumed = position if position is not None and position.epoch == epoch else None
+        progress = EpochProgress(run, keeper, epoch, saves, resumed=resumed)
         accumulated_iter, losses = train_one_epoch(
             model, optimizer, loader, scheduler_for_epoch(scheduler, warmup, epoch, optim_cfg), optim_cfg, device,
-            accumulated_iter, epoch, rank, tb_log, logger, scaler, bad_monitor, show_bar=show_bar,
-            amp_dtype=amp_dtype, stats=stats, picture=picture)
-        bad_monitor.check(epoch)
+            accumulated_iter, epoch, rank, tb_log, logger, scaler, run.bad_monitor, show_bar=show_bar,
+            amp_dtype=amp_dtype, stats=run.stats, picture=picture, progress=progress)
         if losses and math.isnan(first_loss):
             first_loss = losses[0]
-        mean = float(np.mean(losses)) if losses else math.nan
-        epoch_means.append(mean)
-        if rank == 0:
-            logger.info(f"epoch {epoch + 1}/{total_epochs}: mean loss {mean:.4f} over {len(losses)} iterations, "
-                        f"first {losses[0] if losses else math.nan:.4f}, last {losses[-1] if losses else math.nan:.4f}"
-                        f", bad samples {len(bad_monitor.bad)}, NaN / inf points dropped {bad_monitor.nonfinite_points}")
-            trained = epoch + 1
-            if trained % ckpt_save_interval == 0 or trained == total_epochs:
-                prune_checkpoints(ckpt_dir, max_ckpt_save_num)
-                path = ckpt_dir / f"checkpoint_epoch_{trained}.pth"
-                save_checkpoint(checkpoint_state(model, optimizer, trained, accumulated_iter, cfg=cfg, scaler=scaler),
-                                path)
-                logger.info(f"saved {path}")
-    return epoch_means, first_loss, stats
+        epoch_means.append(_end_of_epoch(run, epoch, total_epochs, losses, accumulated_iter, saves,
+                                         max_ckpt_save_num))
+        if saves:
+            keeper.saved()       # --ckpt_save_minutes counts from the newest checkpoint, an epoch's too
+        if progress.stop_ranks and epoch + 1 < total_epochs:   # stopped at the end of an epoch: its checkpoint
+            barrier()
+            raise Preempted(run.ckpt_dir / f"checkpoint_epoch_{epoch + 1}.pth", progress.stop_ranks, epoch,
+                            accumulated_iter)
+    return epoch_means, first_loss, run.stats

@@ -4,6 +4,8 @@
   (0-based) forward calls of the run, i.e. iterations of a run that did not resume.
 - `BEVMAE_TEST_RECORD_MASKS=FILE`: every training batch's frame ids and BEV mask cells are appended to
   FILE.<rank> as one JSON line.
+- `BEVMAE_TEST_KILL="RANK:ITER"`: that rank kills itself with SIGKILL in its forward call ITER (0-based, of this
+  process), in the first attempt of a torchrun job only (TORCHELASTIC_RESTART_COUNT 0 or unset).
 
 `env(...)` gives the environment a subprocess needs for them.
 """
@@ -15,10 +17,11 @@ from pathlib import Path
 
 NAN_LOSS = "BEVMAE_TEST_NAN_LOSS"
 RECORD_MASKS = "BEVMAE_TEST_RECORD_MASKS"
+KILL = "BEVMAE_TEST_KILL"
 HERE = Path(__file__).resolve().parent
 
 
-def env(base=None, nan_loss=None, record_masks=None):
+def env(base=None, nan_loss=None, record_masks=None, kill=None):
     out = dict(os.environ if base is None else base)
     parts = [p for p in out.get("PYTHONPATH", "").split(os.pathsep) if p]
     out["PYTHONPATH"] = os.pathsep.join([str(HERE)] + [p for p in parts if p != str(HERE)])
@@ -26,6 +29,8 @@ def env(base=None, nan_loss=None, record_masks=None):
         out[NAN_LOSS] = nan_loss
     if record_masks:
         out[RECORD_MASKS] = str(record_masks)
+    if kill:
+        out[KILL] = kill
     return out
 
 
@@ -34,9 +39,16 @@ def _rank():
     return dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
 
 
-def _nan_iterations(rank):
-    pairs = [item.split(":") for item in os.environ.get(NAN_LOSS, "").split(",") if item.strip()]
+def _nan_iterations(rank, variable=NAN_LOSS):
+    pairs = [item.split(":") for item in os.environ.get(variable, "").split(",") if item.strip()]
     return {int(it) for r, it in pairs if int(r) == rank}
+
+
+def _killed_here(call):
+    first_attempt = os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") == "0"
+    if first_attempt and call in _nan_iterations(_rank(), KILL):
+        import signal
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def _with_nan_loss(build_network):
@@ -47,6 +59,7 @@ def _with_nan_loss(build_network):
         def nan_forward(batch_dict):
             out = forward(batch_dict)
             if model.training:
+                _killed_here(calls[0])
                 if calls[0] in _nan_iterations(_rank()):
                     out[0]["loss"] = out[0]["loss"] * float("nan")
                 calls[0] += 1
@@ -68,7 +81,7 @@ def _recording(load_data_to_device):
 
 
 def _patch(module):
-    if module.__name__ == "pcdet_bevmae.models" and os.environ.get(NAN_LOSS):
+    if module.__name__ == "pcdet_bevmae.models" and (os.environ.get(NAN_LOSS) or os.environ.get(KILL)):
         module.build_network = _with_nan_loss(module.build_network)
     if module.__name__ == "pcdet_bevmae.engine.trainer" and os.environ.get(RECORD_MASKS):
         module.load_data_to_device = _recording(module.load_data_to_device)
@@ -97,5 +110,5 @@ class _AfterImport(importlib.abc.MetaPathFinder):
 
 
 def install():
-    if os.environ.get(NAN_LOSS) or os.environ.get(RECORD_MASKS):
+    if os.environ.get(NAN_LOSS) or os.environ.get(RECORD_MASKS) or os.environ.get(KILL):
         sys.meta_path.insert(0, _AfterImport())
