@@ -4,6 +4,7 @@ With $OPENPCDET_SRC set (`make test-openpcdet`), OpenPCDet is made importable fi
 imported and registers into it: see openpcdet_site/openpcdet_env.py.
 """
 import copy
+import logging
 import os
 import signal
 import sys
@@ -30,6 +31,25 @@ REPO = Path(__file__).resolve().parents[1]
 TINY_RANGE = [0.0, 0.0, -2.0, 6.4, 6.4, 4.0]
 
 _LOADED = {}
+
+
+class Lines(logging.Handler):
+    """Collects the messages a logger emits."""
+
+    def __init__(self):
+        super().__init__()
+        self.lines = []
+
+    def emit(self, record):
+        self.lines.append(record.getMessage())
+
+
+def logger_with_lines(name):
+    """(a fresh INFO logger that only collects, its list of messages)."""
+    logger, handler = logging.getLogger(f"tests.{name}"), Lines()
+    logger.handlers, logger.propagate = [handler], False
+    logger.setLevel(logging.INFO)
+    return logger, handler.lines
 
 
 def shipped_cfg(name="bevmae_pretrain_paper"):

@@ -5,7 +5,6 @@ the probe's reading of the labels, KITTI raw drives as a folder, the shipped con
 
 The tiny tree is written by hand: its calib files use round numbers, so every expected pixel, box and count
 below is worked out in the comments."""
-import logging
 import os
 import pickle
 import struct
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
+from conftest import logger_with_lines
 from pcdet_bevmae.config import cfg_from_yaml_file
 from pcdet_bevmae.datasets import build_dataset
 from pcdet_bevmae.datasets.dataset import BadSampleError
@@ -122,22 +122,6 @@ def kitti(root, *sets, training=False, logger=None):
     return build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=training, logger=logger)
 
 
-class Lines(logging.Handler):
-    def __init__(self):
-        super().__init__()
-        self.lines = []
-
-    def emit(self, record):
-        self.lines.append(record.getMessage())
-
-
-def logger_with_lines(name):
-    logger, handler = logging.getLogger(f"test_kitti.{name}"), Lines()
-    logger.handlers, logger.propagate = [handler], False
-    logger.setLevel(logging.INFO)
-    return logger, handler.lines
-
-
 def intensities(points):
     return np.round(points[:, 3] * 10).astype(int).tolist()
 
@@ -171,6 +155,13 @@ def test_training_and_testing_scans_pretrain_together_without_split_lists(tree):
     assert batch["frame_id"] == "testing_000000" and len(batch["voxel_coords"]) > 0 and batch["bad_samples"] == []
     with pytest.raises(FileNotFoundError, match=r"ImageSets/train\.txt"):
         kitti(tree, training=True)
+
+
+def test_a_feature_the_velodyne_files_lack_is_named(tree):
+    sets = ("DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list", "x,y,z,intensity,elongation",
+            "DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list", "x,y,z,elongation")
+    with pytest.raises(ValueError, match=r"src_feature_list: \['elongation'\] are not KITTI features.*'intensity'\]"):
+        kitti(tree, *sets)
 
 
 def test_field_of_view_keeps_the_points_inside_camera_2s_image(tree):

@@ -230,8 +230,9 @@ def test_through_the_pipeline_and_feature_selection(tmp_path):
     cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list = ["x", "y", "z", "timestamp"]
     ds = build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
     assert ds.point_feature_encoder.num_point_features == 4
-    cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list = ["x", "y", "z", "ring"]
-    with pytest.raises(ValueError, match="ring"):
+    cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.used_feature_list = ["x", "y", "z", "timestamp"]
+    cfg.DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list = ["x", "y", "z", "ring", "timestamp"]
+    with pytest.raises(ValueError, match=r"\['ring'\] are not nuScenes features.*'intensity', 'timestamp'\]"):
         build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True)
 
 

@@ -55,7 +55,7 @@ except openpcdet_train.HandOffError as err:  # pcdet installed without its sourc
 sys.path.insert(0, str(OPC_TOOLS))  # OpenPCDet's train_utils live in tools/
 from train_utils.optimization import build_optimizer, build_scheduler  # noqa: E402
 from train_utils.train_utils import train_model  # noqa: E402
-from conftest import DetectorDataset  # noqa: E402
+from conftest import DetectorDataset, logger_with_lines  # noqa: E402
 
 TINY_RANGE = "[-9.6,-9.6,-2,9.6,9.6,4]"
 TINY_RANGE_NUS = "[-9.6,-9.6,-5,9.6,9.6,3]"
@@ -113,25 +113,6 @@ def pretrained_ckpt(pretrain_rel, path, seed=0):
                 b.add_(torch.rand_like(b))
     save_checkpoint(checkpoint_state(model, epoch=1, it=1), path)
     return path, model.state_dict()
-
-
-class Lines(logging.Handler):
-    def __init__(self):
-        super().__init__()
-        self.lines = []
-
-    def emit(self, record):
-        self.lines.append(record.getMessage())
-
-
-def logger_with_lines(name):
-    logger = logging.getLogger(f"bridge.{name}")
-    logger.handlers.clear()
-    logger.propagate = False
-    logger.setLevel(logging.INFO)
-    handler = Lines()
-    logger.addHandler(handler)
-    return logger, handler.lines
 
 
 class TbRecorder:

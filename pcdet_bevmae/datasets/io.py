@@ -4,7 +4,19 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import ConfigError
 from .dataset import BadSampleError
+
+
+def source_columns(dataset_cfg, columns, source):
+    """The indices of POINT_FEATURE_ENCODING.src_feature_list among a reader's `columns`, or a ConfigError naming
+    the features that `source` (e.g. "KITTI", "nuScenes") does not have."""
+    src = list(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
+    unknown = [name for name in src if name not in columns]
+    if unknown:
+        raise ConfigError(f"DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: {unknown} are not {source} "
+                          f"features; its reader gives {list(columns)}")
+    return np.array([list(columns).index(name) for name in src])
 
 
 def load_scan(path, num_columns):

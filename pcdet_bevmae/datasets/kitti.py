@@ -29,7 +29,7 @@ import numpy as np
 from ..config import ConfigError
 from ..defaults import KITTI_DEFAULTS
 from .dataset import BadSampleError, PretrainDataset
-from .io import load_scan
+from .io import load_scan, source_columns
 from .kitti_calib import (KittiFileError, calib_from_info, fov_mask, label_annos, normalise_info_annos, png_shape,
                           read_calib, read_label)
 
@@ -71,12 +71,7 @@ class KittiDataset(PretrainDataset):
         if not self.root_path.is_dir():
             raise FileNotFoundError(f"DATA_CONFIG.DATA_PATH {self.root_path} is not a folder; give OpenPCDet's "
                                     "data/kitti (ImageSets/, training/, testing/) or a folder holding velodyne/")
-        src = list(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
-        unknown = [name for name in src if name not in KITTI_COLUMNS]
-        if unknown:
-            raise ConfigError(f"DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: {unknown} are not KITTI "
-                              f"features; the velodyne files hold {list(KITTI_COLUMNS)}")
-        self.columns = np.array([KITTI_COLUMNS.index(name) for name in src])
+        self.columns = source_columns(dataset_cfg, KITTI_COLUMNS, "KITTI")
         option = {key: dataset_cfg.get(key, default) for key, default in KITTI_DEFAULTS.items()}
         self.fov_only, self.read_labels = bool(option["FOV_POINTS_ONLY"]), bool(option["READ_LABELS"])
         self.default_image_shape = tuple(int(v) for v in option["IMAGE_SHAPE"])

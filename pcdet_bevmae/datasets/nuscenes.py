@@ -23,7 +23,7 @@ from ..config import ConfigError
 from ..defaults import DATA_DEFAULTS
 from ..processor.sample_rng import STREAM_SWEEPS
 from .dataset import PretrainDataset
-from .io import load_scan
+from .io import load_scan, source_columns
 
 EGO_RADIUS = 1.0
 NUM_BIN_COLUMNS = 5  # x, y, z, intensity, ring
@@ -60,12 +60,7 @@ class NuScenesDataset(PretrainDataset):
         self.max_sweeps = int(dataset_cfg.get("MAX_SWEEPS", 1))
         if self.max_sweeps < 1:
             raise ConfigError(f"DATA_CONFIG.MAX_SWEEPS = {self.max_sweeps}: at least 1 (the key frame)")
-        src = list(dataset_cfg.POINT_FEATURE_ENCODING.src_feature_list)
-        unknown = [name for name in src if name not in MERGED_COLUMNS]
-        if unknown:
-            raise ConfigError(f"DATA_CONFIG.POINT_FEATURE_ENCODING.src_feature_list: {unknown} are not nuScenes "
-                              f"features; the merged sweeps give {list(MERGED_COLUMNS)}")
-        self.columns = np.array([MERGED_COLUMNS.index(name) for name in src])
+        self.columns = source_columns(dataset_cfg, MERGED_COLUMNS, "nuScenes")
         if dataset_cfg.get("BALANCED_RESAMPLING", False) and logger is not None:
             logger.warning("DATA_CONFIG.BALANCED_RESAMPLING is ignored: class-balanced resampling needs labels; "
                            "pre-training sees every frame once per epoch")
