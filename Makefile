@@ -77,7 +77,7 @@ OPENPCDET_SRC ?= ../OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
-.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real clean
+.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real probe-fair-real-long clean
 
 $(INSTALL_CHOICE):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
@@ -194,13 +194,21 @@ probe-fair: probe-finetune-data
 	$(call ft_pretrain,full,$(DEMO_CFG))
 	PYTHON=$(PY) CKPT=$(call FT_CKPT,full) bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/generated
 
-probe-fair-real: probe-real-data
-	test -f $(REAL_RUN)/pretrain/ckpt/checkpoint_epoch_$(REAL_EPOCHS).pth || OMP_NUM_THREADS=1 $(PY) tools/train.py \
-		--cfg_file $(REAL_CFG) --output_dir $(REAL_RUN)/pretrain --epochs $(REAL_EPOCHS) --ckpt_save_interval 24 \
-		--workers 1 --fix_random_seed --no_progress
-	PYTHON=$(PY) CFG=$(REAL_CFG) CKPT=$(REAL_RUN)/pretrain/ckpt/checkpoint_epoch_$(REAL_EPOCHS).pth \
-		LABELLED=data/real0916_test/labelled VALIDATION=data/real0916_val/validation TEST=data/real0916_test/test \
-		TEST_POINTS=8 EXTRA="--classes car" bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real
+REAL_CKPT = $(REAL_RUN)/pretrain/ckpt/checkpoint_epoch_$(REAL_EPOCHS).pth
+REAL_FAIR = PYTHON=$(PY) CFG=$(REAL_CFG) CKPT=$(REAL_CKPT) LABELLED=data/real0916_test/labelled \
+	VALIDATION=data/real0916_val/validation TEST=data/real0916_test/test EXTRA="--classes car"
+
+$(REAL_CKPT):
+	OMP_NUM_THREADS=1 $(PY) tools/train.py --cfg_file $(REAL_CFG) --output_dir $(REAL_RUN)/pretrain \
+		--epochs $(REAL_EPOCHS) --ckpt_save_interval 24 --workers 1 --fix_random_seed --no_progress
+
+probe-fair-real: probe-real-data $(REAL_CKPT)
+	$(REAL_FAIR) TEST_POINTS=8 bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real
+
+# The eighth round: real scans only, all 14 labelled frames, 480 steps, both inits at their own rate.
+probe-fair-real-long: probe-real-data $(REAL_CKPT)
+	$(REAL_FAIR) STEPS=480 GRID=6.7e-4,2e-3 VAL_POINTS=14 VAL_SEEDS=1 TEST_POINTS=14 TEST_SEEDS=5 EVAL_EVERY=96 \
+		LONGER=0 MIN_BOX_MAP=0.05 bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real_long
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \
