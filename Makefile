@@ -77,7 +77,7 @@ OPENPCDET_SRC ?= ../OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
-.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real probe-fair-real-long clean
+.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real probe-fair-real-long probe-fair-real-aug clean
 
 $(INSTALL_CHOICE):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
@@ -209,6 +209,12 @@ probe-fair-real: probe-real-data $(REAL_CKPT)
 probe-fair-real-long: probe-real-data $(REAL_CKPT)
 	$(REAL_FAIR) STEPS=480 GRID=6.7e-4,2e-3 VAL_POINTS=14 VAL_SEEDS=1 TEST_POINTS=14 TEST_SEEDS=5 EVAL_EVERY=96 \
 		LONGER=0 MIN_BOX_MAP=0.05 bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real_long
+
+# The ninth round: the eighth's, with the grid symmetries as augmentation (--augment) and 320 steps.
+probe-fair-real-aug: probe-real-data $(REAL_CKPT)
+	$(REAL_FAIR) STEPS=320 GRID=6.7e-4,2e-3 VAL_POINTS=14 VAL_SEEDS=1 TEST_POINTS=14 TEST_SEEDS=5 EVAL_EVERY=80 \
+		LONGER=0 MIN_BOX_MAP=0.05 EXTRA="--classes car --augment" bash tools/scripts/fair_comparison.sh \
+		$(FAIR_RUN)/real_aug
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \

@@ -91,6 +91,9 @@ def add_finetune_arguments(parser):
     tune.add_argument("--eval_every", type=int, default=0, metavar="K",
                       help="also score the held-out frames every K steps (the run's 'curve' in --json: does the "
                            "score still rise?); the training itself is unchanged")
+    tune.add_argument("--augment", action="store_true",
+                      help="each step turns / mirrors its batch and targets by one of the eight symmetries of the "
+                           "square BEV grid, drawn per step from the seed (pcdet_bevmae/probe/augment.py)")
     tune.add_argument("--warmup_steps", type=int, default=0, help="first steps train the head alone")
     tune.add_argument("--grad_clip", type=float, default=10.0, help="gradient norm clip")
     tune.add_argument("--plot", default=None, help="sweep: write the probe_map-vs-frames PNG here")

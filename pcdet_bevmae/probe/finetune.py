@@ -25,6 +25,7 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
+from .augment import GridSymmetries
 from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_probe_encoder
 from .head import ProbeHead, batch_centers, probe_loss
 from .metrics import THRESHOLDS, evaluate
@@ -220,6 +221,8 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     optimizer = torch.optim.Adam(groups)
     base = [g["lr"] for g in optimizer.param_groups]
     order = batch_order(len(train_samples), opts.batch_size, opts.steps, seed)
+    symmetries = GridSymmetries(train_samples.frames.dataset) if getattr(opts, "augment", False) else None
+    drawn = symmetries.draw(len(order), seed) if symmetries else None
     losses, curve = [], []
     net.train()
     for step, idx in enumerate(order):
@@ -228,13 +231,20 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
         for g, lr in zip(optimizer.param_groups, base):
             g["lr"] = lr * decay
         batch = train_samples.batch(idx)
+        if symmetries:  # the batch and its targets turned / mirrored together
+            batch = symmetries.batch(batch, drawn[step])
+            targets = [symmetries.targets(train_targets[i], drawn[step], grid, num_classes, opts.min_radius)
+                       for i in idx]
+            rows, step_heat = list(range(len(idx))), torch.from_numpy(np.stack([t.heatmap for t in targets]))
+        else:
+            targets, rows, step_heat = train_targets, idx, heat[idx]
         if warm:
             with torch.no_grad():
                 bev = net.bev(batch)
         else:
             bev = net.bev(batch)
-        centers, offsets, boxes = batch_centers(train_targets, idx)
-        loss = probe_loss(net.head(bev), heat[idx], centers, offsets, boxes)
+        centers, offsets, boxes = batch_centers(targets, rows)
+        loss = probe_loss(net.head(bev), step_heat, centers, offsets, boxes)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)

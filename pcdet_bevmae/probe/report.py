@@ -33,9 +33,10 @@ def report_runs(paths, out_json=None):
         raise ProbeError(f"--report: give JSON files of one kind (sweep or ablations), got {sorted(map(str, kinds))}")
     steps = {p["args"].get("steps") for p in payloads}
     frames = {tuple(p["held_out_frames"]) for p in payloads}
-    drawn = {bool(p["args"].get("draw_frames", False)) for p in payloads}
+    drawn = {(bool(p["args"].get("draw_frames", False)), bool(p["args"].get("augment", False))) for p in payloads}
     if len(steps) != 1 or len(frames) != 1 or len(drawn) != 1:
-        raise ProbeError("--report: the files differ in --steps, in their held-out frames or in --draw_frames")
+        raise ProbeError("--report: the files differ in --steps, in their held-out frames, in --draw_frames or in "
+                         "--augment")
     check_provenance(paths, payloads)
     records = _unique_runs(r for p in payloads for r in p["runs"])
     seeds = sorted({r["seed"] for r in records})

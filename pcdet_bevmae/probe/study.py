@@ -151,7 +151,8 @@ def run_sweep(cfg, data_path, ckpt, opts, seeds):
     log(f"fine-tune sweep: labelled frames from {first.data_cfg.DATA_PATH} ({points} {drawn}, of "
         f"{len(first.train.dataset.infos)} train-split frames), {len(setup.val_samples)} held-out frames, BEV "
         f"{setup.grid.height} x {setup.grid.width}; {opts.steps} steps of {opts.batch_size} frames, head lr {opts.lr}, "
-        f"encoder lr {sorted({a[2] for a in arms})}, {opts.warmup_steps} head-only warm-up steps; seeds {seeds}")
+        f"encoder lr {sorted({a[2] for a in arms})}, {opts.warmup_steps} head-only warm-up steps"
+        f"{', grid symmetries as augmentation' if getattr(opts, 'augment', False) else ''}; seeds {seeds}")
     records = []
     start = time.time()
     for n in points:
