@@ -77,7 +77,7 @@ OPENPCDET_SRC ?= ../OpenPCDet
 # Imported by OpenPCDet's data pipeline on this path and not otherwise in the test environment.
 OPENPCDET_TEST_DEPS ?= scikit-image
 
-.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real probe-fair-real-long probe-fair-real-aug clean
+.PHONY: venv install demo test test-core test-openpcdet probe probe-finetune probe-study probe-ablations probe-finetune-data probe-real-data probe-fair probe-fair-real probe-fair-real-long probe-fair-real-aug probe-fair-real-aug-long clean
 
 $(INSTALL_CHOICE):
 	test -x $(PY) || $(PYTHON) -m venv $(VENV_ARGS) $(VENV)
@@ -215,6 +215,12 @@ probe-fair-real-aug: probe-real-data $(REAL_CKPT)
 	$(REAL_FAIR) STEPS=320 GRID=6.7e-4,2e-3 VAL_POINTS=14 VAL_SEEDS=1 TEST_POINTS=14 TEST_SEEDS=5 EVAL_EVERY=80 \
 		LONGER=0 MIN_BOX_MAP=0.05 EXTRA="--classes car --augment" bash tools/scripts/fair_comparison.sh \
 		$(FAIR_RUN)/real_aug
+
+# The tenth round: the ninth's with 640 steps, each init at the rate the ninth's validation chose.
+probe-fair-real-aug-long: probe-real-data $(REAL_CKPT)
+	$(REAL_FAIR) STEPS=640 RATES=pretrained=0.002,random=0.00067 VAL_POINTS=14 VAL_SEEDS=1 TEST_POINTS=14 \
+		TEST_SEEDS=5 EVAL_EVERY=80 LONGER=0 MIN_BOX_MAP=0.05 EXTRA="--classes car --augment" \
+		bash tools/scripts/fair_comparison.sh $(FAIR_RUN)/real_aug_long
 
 # $(call ft_pretrain,NAME,CFG): pre-train one variant on the unlabelled frames unless its checkpoint exists.
 ft_pretrain = test -f $(call FT_CKPT,$(1)) || OMP_NUM_THREADS=$(FT_THREADS) $(PY) tools/train.py --cfg_file $(2) \

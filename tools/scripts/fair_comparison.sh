@@ -12,6 +12,7 @@
 #   EVAL_EVERY (24)                     validation runs score the held-out frames every this many steps too
 #   LONGER (1)                          0: no 2 x STEPS run; both inits keep STEPS (the eighth round)
 #   MIN_BOX_MAP (0)                     both inits' validation box_map at their rates must reach it, or no test runs
+#   RATES                               e.g. pretrained=2e-3,random=6.7e-4: each init's rate, chosen before; no grid
 #   EXTRA                               more tools/probe.py arguments, last (e.g. --classes car, --set ...)
 # 1. Validation: each init at every lr of GRID (two processes), and --report chooses the lr per init.
 # 2. Random init at its lr for 2 x STEPS on validation: if its mean box_map is higher than at STEPS, its test runs
@@ -44,6 +45,7 @@ TEST_SEEDS=${TEST_SEEDS:-5}
 EVAL_EVERY=${EVAL_EVERY:-24}
 LONGER=${LONGER:-1}
 MIN_BOX_MAP=${MIN_BOX_MAP:-0}
+RATES=${RATES:-}
 EXTRA=${EXTRA:-}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p "$OUT"
@@ -61,14 +63,16 @@ run_to() {  # run_to FILE probe-args...: the run unless FILE exists
     [ -f "$file" ] || probe "$@" --json "$file" > "${file%.json}.log" 2>&1
 }
 
-echo "== 1. validation grid ($GRID), $VAL_POINTS labelled frames, $VAL_SEEDS seeds, $STEPS steps"
+echo "== 1. validation grid (${RATES:-$GRID}), $VAL_POINTS labelled frames, $VAL_SEEDS seeds, $STEPS steps"
 for init in pretrained random; do
+    rates=$GRID
+    if [ -n "$RATES" ]; then rates=${RATES#*"$init"=}; rates=${rates%%,*}; fi
     run_to "$OUT/val_$init.json" --val_data "$VALIDATION" --steps "$STEPS" --eval_every "$EVAL_EVERY" \
-        --train_frames "$VAL_POINTS" --seed 0 --seeds "$VAL_SEEDS" --encoder_lr "$GRID" --inits $init &
+        --train_frames "$VAL_POINTS" --seed 0 --seeds "$VAL_SEEDS" --encoder_lr "$rates" --inits $init &
 done
 wait
 "$PY" "$REPO/tools/probe.py" --report "$OUT/val_pretrained.json" "$OUT/val_random.json" | tee "$OUT/val_report.txt"
-CHOICE=$(grep -o 'best_encoder_lr pretrained=[^ ]*' "$OUT/val_report.txt" | cut -d' ' -f2)
+CHOICE=${RATES:-$(grep -o 'best_encoder_lr pretrained=[^ ]*' "$OUT/val_report.txt" | cut -d' ' -f2)}
 RANDOM_LR=${CHOICE##*random=}
 PRETRAINED_LR=${CHOICE%%,*}
 PRETRAINED_LR=${PRETRAINED_LR#pretrained=}
