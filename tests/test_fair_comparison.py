@@ -74,3 +74,13 @@ def test_an_init_below_the_floor_stops_the_script_before_any_test_frame(tiny_sce
     assert proc.returncode == 3, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "no test runs" in (out / "val_gate.txt").read_text()
     assert not list(out.glob("test_*"))
+
+
+def test_rates_given_before_replace_the_grid(tiny_scenes, tmp_path):  # noqa: F811
+    proc, out = _run_script(tiny_scenes, tmp_path, LONGER="0", RATES="pretrained=0.001,random=0.0001", TEST_SEEDS="1")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert _rates(out, "val_pretrained") == [("pretrained", 0.001, 0)]
+    assert _rates(out, "val_random") == [("random", 0.0001, 0)]
+    assert _rates(out, "test_pretrained_s0") == [("pretrained", 0.001, 0)]
+    assert _rates(out, "test_random_s0") == [("random", 0.0001, 0)]
+    assert _rates(out, "test_random_same_s0") == [("random", 0.001, 0)]
