@@ -178,6 +178,28 @@ def test_evaluate_gives_box_map_per_class_threshold():
     assert result["box_map"] == pytest.approx(0.5) and result["box_iou"] == {"Vehicle": 0.5, "Pedestrian": 0.3}
     assert result["probe_map"] == pytest.approx(1.0)  # both centres within 1 m
 
+def test_box_errors_pair_each_true_box_with_its_nearest_prediction():
+    from pcdet_bevmae.probe.metrics import box_errors
+
+    # Frame 0: truth 4 x 2 at (10, 0), heading 0. Nearest prediction 0.3 m off, 2 x 4 turned 90 degrees: the same
+    #   footprint shifted 0.3 m -> IoU (3.7 * 2) / (16 - 7.4) = 0.8605; heading error 90, length -2, width +2.
+    #   A farther prediction (20, 0) is not the nearest.
+    # Frame 1: truth 4 x 2 at (0, 0), heading 180 deg; prediction 0.5 m off in y, 4.5 x 2, heading 0: half a
+    #   turn away, so heading error 0; length +0.5, width 0; IoU of 4 x 2 against 4.5 x 2 shifted 0.5 m across:
+    #   overlap 4 * 1.5 = 6, union 8 + 9 - 6 = 11 -> 0.5455.
+    # Frame 2: the only prediction is 3 m away: not within 1 m, left out of the medians.
+    preds = [_box_frame([0.9, 0.8], [[10.3, 0, 0, 2.0, 4.0, 1.5, math.pi / 2], [20, 0, 0, 4, 2, 1.5, 0]]),
+             _box_frame([0.5], [[0.0, 0.5, 0, 4.5, 2.0, 1.5, 0.0]]),
+             _box_frame([0.7], [[8.0, 5.0, 0, 4, 2, 1.5, 0]])]
+    truths = [np.array([[10.0, 0, 0, 4, 2, 1.5, 0]]), np.array([[0.0, 0, 0, 4, 2, 1.5, math.pi]]),
+              np.array([[5.0, 5.0, 0, 4, 2, 1.5, 0]])]
+    out = box_errors(preds, truths)
+    assert (out["true"], out["within"]) == (3, 2)
+    assert out["heading_deg"] == pytest.approx(45.0)
+    assert out["length_m"] == pytest.approx((-2 + 0.5) / 2) and out["width_m"] == pytest.approx(1.0)
+    assert out["iou"] == pytest.approx((7.4 / 8.6 + 6 / 11) / 2, abs=1e-9)
+
+
 # ----------------------------------------------------------------------------- the frozen encoder
 
 PROBE_RANGE = [-6.4, -6.4, -2.0, 6.4, 6.4, 4.0]  # 64 x 64 x 40 voxels of 0.2 m -> 8 x 8 BEV cells of 1.6 m

@@ -136,5 +136,33 @@ def evaluate(predictions, truths, class_names, thresholds=THRESHOLDS):
     out = {"ap": ap, "mean": mean, "probe_map": float(np.mean([mean[t] for t in thresholds])), "num_gt": num_gt}
     if with_boxes:
         out.update(box_ap=box_ap, box_iou={name: iou_threshold(name) for name in class_names},
-                   box_map=float(np.mean([box_ap[name] for name in present])) if present else float("nan"))
+                   box_map=float(np.mean([box_ap[name] for name in present])) if present else float("nan"),
+                   box_errors={name: box_errors([f[c] for f in predictions], [f[c] for f in truths])
+                               for c, name in enumerate(class_names)})
     return out
+
+
+def box_errors(predictions, truths, within=1.0):
+    """Where box AP is lost, for one class: each true box is paired with the nearest predicted centre of its frame
+    (any score). Returns the number of true boxes and of those with a prediction within `within` metres, and over
+    those, the medians of the heading error modulo 180 degrees (a half-turned box is the same box; 0-90), of the
+    length and width errors (predicted - true, metres) and of the BEV IoU."""
+    heading, length, width, iou = [], [], [], []
+    for pred, gt in zip(predictions, truths):
+        if not len(gt) or not len(pred[0]):
+            continue
+        gt = np.asarray(gt, dtype=np.float64).reshape(len(gt), -1)
+        boxes = np.asarray(pred[2], dtype=np.float64).reshape(-1, 7)
+        dist = np.linalg.norm(boxes[:, None, :2] - gt[None, :, :2], axis=2)
+        for g, p in enumerate(np.argmin(dist, axis=0)):
+            if dist[p, g] > within:
+                continue
+            turn = abs(boxes[p, 6] - gt[g, 6]) % np.pi
+            heading.append(np.degrees(min(turn, np.pi - turn)))
+            length.append(boxes[p, 3] - gt[g, 3])
+            width.append(boxes[p, 4] - gt[g, 4])
+            iou.append(rotated_iou(boxes[p:p + 1, [0, 1, 3, 4, 6]], gt[g:g + 1, [0, 1, 3, 4, 6]])[0, 0])
+    def median(v):
+        return float(np.median(v)) if v else float("nan")
+    return {"true": int(sum(len(t) for t in truths)), "within": len(heading), "heading_deg": median(heading),
+            "length_m": median(length), "width_m": median(width), "iou": median(iou)}

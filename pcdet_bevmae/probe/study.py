@@ -121,7 +121,8 @@ def _record(result, init, label=None):
            "loss_curve": [round(v, 4) for v in result.get("losses", [])], "score_curve": result.get("curve", []),
            "seconds": round(result["seconds"], 2), "train_frame_ids": result["train_frame_ids"]}
     if "box_map" in result:
-        out.update(box_map=result["box_map"], box_ap=dict(result["box_ap"]), box_iou=dict(result["box_iou"]))
+        out.update(box_map=result["box_map"], box_ap=dict(result["box_ap"]), box_iou=dict(result["box_iou"]),
+                   box_errors=dict(result.get("box_errors", {})))
     if label is not None:
         out["variant"] = label
     return out
