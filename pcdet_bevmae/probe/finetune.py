@@ -16,6 +16,7 @@ Per run (one init, one number of labelled frames, one seed s):
 
 Nothing here reads a held-out frame before step 5.
 """
+import contextlib
 import copy
 import math
 import time
@@ -217,12 +218,11 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     head.set_normalization(feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3)))
     del feats
     heat = torch.from_numpy(np.stack([t.heatmap for t in train_targets]))
-    groups = param_groups(net, opts.lr, opts.encoder_lr)
-    optimizer = torch.optim.Adam(groups)
+    optimizer = torch.optim.Adam(param_groups(net, opts.lr, opts.encoder_lr))
     base = [g["lr"] for g in optimizer.param_groups]
     order = batch_order(len(train_samples), opts.batch_size, opts.steps, seed)
     symmetries = GridSymmetries(train_samples.frames.dataset) if getattr(opts, "augment", False) else None
-    drawn = symmetries.draw(len(order), seed) if symmetries else None
+    drawn = symmetries and symmetries.draw(len(order), seed)
     losses, curve = [], []
     net.train()
     for step, idx in enumerate(order):
@@ -230,18 +230,12 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
         decay = 0.5 * (1 + math.cos(math.pi * step / max(len(order), 1)))
         for g, lr in zip(optimizer.param_groups, base):
             g["lr"] = lr * decay
-        batch = train_samples.batch(idx)
+        batch, targets, rows, step_heat = train_samples.batch(idx), train_targets, idx, heat[idx]
         if symmetries:  # the batch and its targets turned / mirrored together
-            batch = symmetries.batch(batch, drawn[step])
-            targets = [symmetries.targets(train_targets[i], drawn[step], grid, num_classes, opts.min_radius)
-                       for i in idx]
-            rows, step_heat = list(range(len(idx))), torch.from_numpy(np.stack([t.heatmap for t in targets]))
-        else:
-            targets, rows, step_heat = train_targets, idx, heat[idx]
-        if warm:
-            with torch.no_grad():
-                bev = net.bev(batch)
-        else:
+            batch, targets, step_heat = symmetries.turned(batch, [train_targets[i] for i in idx], drawn[step], grid,
+                                                          num_classes, opts.min_radius)
+            rows = list(range(len(idx)))
+        with torch.no_grad() if warm else contextlib.nullcontext():
             bev = net.bev(batch)
         centers, offsets, boxes = batch_centers(targets, rows)
         loss = probe_loss(net.head(bev), step_heat, centers, offsets, boxes)
