@@ -57,17 +57,13 @@ class EpochDistributedSampler(DistributedSampler):
                 "start": 0}
 
     def __iter__(self):
-        epoch = self.epoch
-        if self._resumed is not None and self._resumed["epoch"] == epoch:
-            plan = self._resumed
-            indices = plan["order"][self.rank, plan["start"]:].tolist()
-        else:
-            indices = self.epoch_order()[self.rank:self.total_size:self.num_replicas]
-        return ((epoch, index) for index in indices)
+        plan = self._plan()
+        return ((plan["epoch"], index) for index in plan["order"][self.rank, plan["start"]:].tolist())
 
     def __len__(self):
-        if self._resumed is not None and self._resumed["epoch"] == self.epoch:
-            return self._resumed["order"].shape[1] - self._resumed["start"]
+        plan = self._resumed
+        if plan is not None and plan["epoch"] == self.epoch:
+            return plan["order"].shape[1] - plan["start"]
         return self.num_samples
 
     def position(self, consumed):
