@@ -30,13 +30,14 @@ from . import spconv_cpu
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
                 "--launcher", "--tcp_port", "--seed", "--local_rank", "--local-rank", "--max_ckpt_save_num",
                 "--output_dir", "--dist_timeout", "--ckpt_save_iters", "--ckpt_save_minutes", "--stop_signals"}
+_EPOCH_ENDS_ONLY = "OpenPCDet's train.py writes checkpoints at epoch ends only (docs/preemption.md)"
 _DROPPED = {"--output_dir": "OpenPCDet writes to OpenPCDet/output/<group>/<cfg>/<extra_tag>",
             "--seed": "OpenPCDet seeds with --fix_random_seed (666 + rank)",
             "--no_progress": "OpenPCDet's train.py has no such flag",
             "--dist_timeout": "OpenPCDet's train.py has no such flag; its process group keeps torch's default "
                               "timeout",
-            "--ckpt_save_iters": "OpenPCDet's train.py writes checkpoints at epoch ends only (docs/preemption.md)",
-            "--ckpt_save_minutes": "OpenPCDet's train.py writes checkpoints at epoch ends only (docs/preemption.md)",
+            "--ckpt_save_iters": _EPOCH_ENDS_ONLY,
+            "--ckpt_save_minutes": _EPOCH_ENDS_ONLY,
             "--stop_signals": "OpenPCDet's train.py handles no stop signal (docs/preemption.md)"}
 _PATH_FLAGS = ("--ckpt", "--pretrained_model")
 
