@@ -12,7 +12,7 @@ PIP := $(PY) -m pip
 # keep (never install torch), cpu (the CPU build: from pip's own sources when they hold it, e.g. a wheel on disk,
 # else from PyTorch's CPU wheel index), cuda (PyPI's build). SPCONV_EXTRA: auto (the spconv wheel for the torch the
 # virtualenv ends up with, read from its torch.version.cuda once torch is installed: the table of docs/install.md,
-# in pcdet_bevmae/compat/spconv_wheels.py), or one by name: cpu, cu118, cu121, cu124, cu126.
+# in pcdet_bevmae/backends/spconv_wheels.py), or one by name: cpu, cu118, cu121, cu124, cu126.
 HAVE_GPU := $(shell command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1 && echo 1)
 ifeq ($(HAVE_GPU),1)
 TORCH_AUTO := cuda
@@ -24,7 +24,7 @@ TORCH ?= auto
 TORCH_VERSION ?= 2.13.0
 TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
 # The extra and wheel the recipes install: the one named, or (auto) asked of the virtualenv's torch when they run.
-SPCONV_PICK = $(PY) pcdet_bevmae/compat/spconv_wheels.py
+SPCONV_PICK = $(PY) pcdet_bevmae/backends/spconv_wheels.py
 SPCONV = $(if $(filter auto,$(SPCONV_EXTRA)),$$($(SPCONV_PICK) --extra),$(SPCONV_EXTRA))
 SPCONV_WHEEL = $(if $(filter auto,$(SPCONV_EXTRA)),$$($(SPCONV_PICK) --wheel),$(if $(filter cpu,$(SPCONV_EXTRA)),spconv,spconv-$(SPCONV_EXTRA)))
 # The install is redone when the choice changes: this file names it.

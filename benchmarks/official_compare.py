@@ -41,7 +41,7 @@ What the harness does to run the official code (in its child process only; nothi
   scipy, scikit-image, scikit-learn, pyransac3d, PIL, cv2, kornia, torch_scatter) are stubbed the same way, only
   when not importable and only for imports made by files under DIR; the child lists what it stubbed. None of
   them is used by the pre-training step (the RANSAC ground removal belongs to the `_dbscan` variant, not run).
-- `pcdet_bevmae.compat.spconv_cpu.apply()` first, this project's spconv CPU patch (CPU backward without a CUDA
+- `pcdet_bevmae.backends.spconv_cpu.apply()` first, this project's spconv CPU patch (CPU backward without a CUDA
   driver, the scatter-add race, contiguous gradients), which the package itself applies only in its own models'
   forward; spconv is imported by the fork as
   `spconv.pytorch`, so the fork's encoder runs on spconv 2.x unchanged. Any other `pcdet` on the path is
@@ -143,7 +143,7 @@ def load_our_cfg(cfg_file):
 def child_official(args, frames, device):
     import numpy as np
     import torch
-    from pcdet_bevmae.compat import spconv_cpu
+    from pcdet_bevmae.backends import spconv_cpu
     spconv_cpu.apply()  # the fork's encoder runs spconv on the CPU outside this package's models
     src = Path(args.official_src).resolve()
     ours = geometry_of(load_our_cfg(args.cfg_file).DATA_CONFIG)

@@ -1,10 +1,10 @@
 """BEV-MAE pre-training for OpenPCDet sparse-conv encoders."""
 from .version import __version__
-from .compat import spconv_wheels as _spconv_wheels
+from .backends import spconv_wheels as _spconv_wheels
 
 _spconv_wheels.check_single_spconv(cuda_version=_spconv_wheels.torch_cuda_version())
 
-from .compat import openpcdet as _openpcdet  # noqa: E402
+from .openpcdet import bridge as _openpcdet  # noqa: E402
 
 _openpcdet.register_if_available()  # into OpenPCDet's registries, when pcdet is importable
 

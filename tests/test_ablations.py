@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from easydict import EasyDict
 
 from conftest import REPO, TINY_RANGE, make_tiny_cfg
-from pcdet_bevmae.compat import spconv_cpu
+from pcdet_bevmae.backends import spconv_cpu
 from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file, to_plain
 from pcdet_bevmae.datasets.dataset import collate_batch
 from pcdet_bevmae.models.decoders import BEVMAEDecoder

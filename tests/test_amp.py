@@ -15,8 +15,8 @@ import torch
 from easydict import EasyDict
 
 from conftest import make_tiny_cfg
-from pcdet_bevmae.compat import spconv_cpu
-from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+from pcdet_bevmae.backends import spconv_cpu
+from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
 from pcdet_bevmae.engine.optimization import build_optimizer
 from pcdet_bevmae.models.amp import amp_settings, cpu_has_fast_bf16, keep_input_layer_fp32, training_amp
 from pcdet_bevmae.models.encoders import VoxelResBackBone8x

@@ -7,9 +7,9 @@ import torch
 from torch import nn
 
 import pcdet_bevmae
-from pcdet_bevmae.engine import checkpoint as ckpt
+from pcdet_bevmae.checkpoints import files as ckpt
 from pcdet_bevmae.transfer import load_pretrained
-from pcdet_bevmae.engine.checkpoint import (
+from pcdet_bevmae.checkpoints.files import (
     CheckpointError, checkpoint_files, checkpoint_state, find_resume_checkpoint, load_checkpoint,
     load_model_state, prune_checkpoints, save_checkpoint,
 )

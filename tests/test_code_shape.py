@@ -1,5 +1,5 @@
-"""The package's shape: no import cycles (imports inside functions count), small modules and functions, and
-OpenPCDet imported in one module only. Read from the source with `ast`, so nothing is imported here."""
+"""The package's shape: no import cycles (imports inside functions count), packages in layers that import only
+downwards, small modules and functions, and OpenPCDet imported in one module only. Read from the source with `ast`, so nothing is imported here."""
 import ast
 from pathlib import Path
 
@@ -8,7 +8,11 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "pcdet_bevmae"
 MAX_MODULE_LINES = 350
 MAX_FUNCTION_LINES = 60
-OPENPCDET_MODULE = "pcdet_bevmae.compat.openpcdet"
+OPENPCDET_MODULE = "pcdet_bevmae.openpcdet.bridge"
+# The package's sub-packages and top-level modules, from the ground up: each may import only those before it.
+# The package's own __init__ (registration on import) stands above them all.
+LAYERS = ("version", "defaults", "geometry", "config", "schema", "backends", "processor", "datasets",
+          "checkpoints", "models", "viz", "transfer", "openpcdet", "engine", "probe", "demo")
 
 
 def modules_of(package_dir):
@@ -94,6 +98,45 @@ def test_the_cycle_finder_sees_a_cycle_through_a_lazy_import(tmp_path):
 
 def test_no_import_cycles():
     assert import_cycles(import_graph(PACKAGE)) == []
+
+
+def package_of(name):
+    """The first name under the package (`pcdet_bevmae.engine.trainer` -> `engine`); None for the package itself."""
+    parts = name.split(".")
+    return parts[1] if len(parts) > 1 else None
+
+
+def upward_imports(graph, layers):
+    """The imports that run from a layer to one above it (or to one not in `layers`), as 'a -> b' lines."""
+    rank = {name: i for i, name in enumerate(layers)}
+    found = []
+    for module, targets in sorted(graph.items()):
+        source = package_of(module)
+        if source is None:
+            continue
+        for target in sorted(targets):
+            into = package_of(target)
+            if into != source and (into not in rank or source not in rank or rank[into] > rank[source]):
+                found.append(f"{module} -> {target}")
+    return found
+
+
+def test_the_layer_check_sees_an_import_running_up(tmp_path):
+    pkg = tmp_path / "pkg"
+    for sub in ("low", "high"):
+        (pkg / sub).mkdir(parents=True)
+        (pkg / sub / "__init__.py").write_text("")
+    (pkg / "__init__.py").write_text("from .high import top\n")
+    (pkg / "high" / "top.py").write_text("from ..low import base\n")
+    (pkg / "low" / "base.py").write_text("def f():\n    from ..high.top import g\n")
+    assert upward_imports(import_graph(pkg), ("low", "high")) == ["pkg.low.base -> pkg.high.top"]
+    assert upward_imports(import_graph(pkg), ("high", "low")) == ["pkg.high.top -> pkg.low.base"]
+
+
+def test_packages_import_only_the_layers_below():
+    graph = import_graph(PACKAGE)
+    assert sorted({package_of(name) for name in graph} - {None}) == sorted(LAYERS)
+    assert upward_imports(graph, LAYERS) == []
 
 
 def test_modules_are_small():

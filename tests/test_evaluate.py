@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_bevmae.compat import openpcdet
-from pcdet_bevmae.compat.evaluate import openpcdet_test_argv
+from pcdet_bevmae.openpcdet import bridge as openpcdet
+from pcdet_bevmae.openpcdet.evaluate import openpcdet_test_argv
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -10,7 +10,7 @@ from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401
 
 
 def _run_script(tiny_scenes, tmp_path, **settings):  # noqa: F811
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe.features import open_frames, probe_data_config
     from pcdet_bevmae.probe.run import build_probe_model
 

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from easydict import EasyDict
 
-from pcdet_bevmae.compat import openpcdet, openpcdet_train
+from pcdet_bevmae.openpcdet import bridge as openpcdet
+from pcdet_bevmae.openpcdet import train as openpcdet_train
 
 REPO = Path(__file__).resolve().parents[1]
 FINETUNE = REPO / "tools" / "finetune.py"
@@ -131,7 +132,7 @@ def test_the_hand_off_passes_a_batch_openpcdet_divides_into_the_same_frames_per_
 
 
 def test_evaluation_passes_the_batch_the_same_way(tmp_path):
-    from pcdet_bevmae.compat.evaluate import openpcdet_test_argv
+    from pcdet_bevmae.openpcdet.evaluate import openpcdet_test_argv
 
     tools = tmp_path / "tools"
     tools.mkdir()

@@ -18,7 +18,7 @@ SNAPSHOT = textwrap.dedent('''
 
     PACKAGE_MODULES = ("pcdet_bevmae", "pcdet_bevmae.models", "pcdet_bevmae.engine.trainer",
                        "pcdet_bevmae.datasets", "pcdet_bevmae.transfer", "pcdet_bevmae.probe")
-    # Registration into OpenPCDet replaces these on purpose (compat/openpcdet.py): not side effects.
+    # Registration into OpenPCDet replaces these on purpose (openpcdet/bridge.py): not side effects.
     REGISTERED = {"pcdet.datasets.dataset.DatasetTemplate." + name
                   for name in ("__init__", "prepare_data", "collate_batch")}
 
@@ -114,7 +114,7 @@ SNAPSHOT = textwrap.dedent('''
     for name in PACKAGE_MODULES:
         importlib.import_module(name)
     if sys.argv[1] == "apply":
-        from pcdet_bevmae.compat import spconv_cpu
+        from pcdet_bevmae.backends import spconv_cpu
 
         spconv_cpu.apply()
     print(json.dumps(changed(before, snapshot())))
@@ -125,7 +125,7 @@ FIRST_FORWARD = textwrap.dedent('''
     import torch
     from easydict import EasyDict
 
-    from pcdet_bevmae.compat import spconv_cpu
+    from pcdet_bevmae.backends import spconv_cpu
     from pcdet_bevmae.models import VoxelResBackBone8x
 
     assert not spconv_cpu.applied(), "applied before any forward"

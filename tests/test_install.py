@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_bevmae.compat.spconv_wheels import (SpconvWheelError, check_single_spconv, installed_spconv_wheels,
+from pcdet_bevmae.backends.spconv_wheels import (SpconvWheelError, check_single_spconv, installed_spconv_wheels,
                                                spconv_extra_for_torch, wheel_for_torch)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,7 +48,7 @@ def test_the_makefiles_pick_reads_the_installed_torch(tmp_path, cuda, flag, out,
     """The file run as a script (what SPCONV_EXTRA=auto runs), with a stand-in torch whose version.cuda is given."""
     (tmp_path / "torch").mkdir()
     (tmp_path / "torch" / "__init__.py").write_text(f"class version:\n    cuda = {cuda}\n")
-    proc = subprocess.run([sys.executable, str(REPO / "pcdet_bevmae" / "compat" / "spconv_wheels.py"), flag],
+    proc = subprocess.run([sys.executable, str(REPO / "pcdet_bevmae" / "backends" / "spconv_wheels.py"), flag],
                           capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(tmp_path)))
     assert (proc.stdout, proc.returncode) == (out, code), proc.stderr
     if code:

@@ -16,7 +16,7 @@ import pytest
 import torch
 from easydict import EasyDict
 
-from pcdet_bevmae.engine.checkpoint import load_checkpoint
+from pcdet_bevmae.checkpoints.files import load_checkpoint
 from pcdet_bevmae.transfer import load_pretrained
 from pcdet_bevmae.models import BACKBONES_3D
 

@@ -24,7 +24,8 @@ import yaml
 
 pytest.importorskip("pcdet")
 
-from pcdet_bevmae.compat import openpcdet, openpcdet_train  # noqa: E402
+from pcdet_bevmae.openpcdet import bridge as openpcdet  # noqa: E402
+from pcdet_bevmae.openpcdet import train as openpcdet_train  # noqa: E402
 
 if not openpcdet.available():
     pytest.skip(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}", allow_module_level=True)
@@ -40,10 +41,10 @@ from pcdet.models.backbones_2d import map_to_bev  # noqa: E402
 from pcdet.models.backbones_3d import vfe  # noqa: E402
 from pcdet.models.detectors.detector3d_template import Detector3DTemplate  # noqa: E402
 
-from pcdet_bevmae.compat.openpcdet import check_transfer  # noqa: E402
+from pcdet_bevmae.openpcdet.bridge import check_transfer  # noqa: E402
 from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo import write_folder, write_waymo_processed  # noqa: E402
-from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint  # noqa: E402
+from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS, bev_mae_masking  # noqa: E402
 from pcdet_bevmae.transfer import PretrainedLoadError, load_pretrained  # noqa: E402
 
@@ -132,7 +133,7 @@ def test_registration():
     assert DataProcessor.bev_mae_masking is bev_mae_masking
     for name in ("__init__", "prepare_data", "collate_batch"):
         assert getattr(DatasetTemplate.__dict__[name], "__func__", DatasetTemplate.__dict__[name]).__module__ == \
-            "pcdet_bevmae.compat.openpcdet"
+            "pcdet_bevmae.openpcdet.bridge"
     # The BEVMAE built from our config is OpenPCDet's encoder / HeightCompression plus our token VFE and decoder.
     cfg = cfg_from_yaml_file(REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml")
     model = build_network(model_cfg=cfg.MODEL, num_class=3, dataset=FakeDataset(cfg))

@@ -11,7 +11,8 @@ import torch
 
 pytest.importorskip("pcdet")
 
-from pcdet_bevmae.compat import openpcdet, sample_identity  # noqa: E402
+from pcdet_bevmae.openpcdet import bridge as openpcdet  # noqa: E402
+from pcdet_bevmae.openpcdet import sample_identity  # noqa: E402
 
 if not openpcdet.available():
     pytest.skip(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}", allow_module_level=True)

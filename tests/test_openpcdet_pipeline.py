@@ -30,7 +30,7 @@ from pcdet.models import build_network, model_fn_decorator  # noqa: E402
 from train_utils import train_utils as opc_train_utils  # noqa: E402  (OpenPCDet's tools/, on sys.path)
 from train_utils.optimization import build_optimizer, build_scheduler  # noqa: E402
 
-from pcdet_bevmae.compat import openpcdet  # noqa: E402
+from pcdet_bevmae.openpcdet import bridge as openpcdet  # noqa: E402
 from pcdet_bevmae.config import cfg_from_yaml_file  # noqa: E402
 from pcdet_bevmae.demo import write_waymo_processed  # noqa: E402
 from pcdet_bevmae.engine import train_cli  # noqa: E402
@@ -235,7 +235,7 @@ torch.manual_seed(7)
 _, loader, _ = build_dataloader(cfg.DATA_CONFIG, cfg.CLASS_NAMES, batch_size=2, dist=False, workers=0,
                                 logger=logging.getLogger("stock"), training=True)
 batches = [batch for _, batch in zip(range(2), loader)]
-plugin = "pcdet_bevmae" in sys.modules and DatasetTemplate.collate_batch.__module__ == "pcdet_bevmae.compat.openpcdet"
+plugin = "pcdet_bevmae" in sys.modules and DatasetTemplate.collate_batch.__module__ == "pcdet_bevmae.openpcdet.bridge"
 with open(out, "wb") as f:
     pickle.dump({"plugin": plugin, "batches": batches}, f)
 '''

@@ -1,6 +1,6 @@
 """A stock-style OpenPCDet dataset (a DatasetTemplate subclass, as a user writes one for their own data) gives
 identical batches with and without `import pcdet_bevmae`: every key, dtype and value, same seeds. The bridge
-wraps DatasetTemplate.__init__ / prepare_data / collate_batch (compat/openpcdet.py's docstring says why); a
+wraps DatasetTemplate.__init__ / prepare_data / collate_batch (openpcdet/bridge.py's docstring says why); a
 non-BEV-MAE config must take OpenPCDet's own code paths through all three.
 
 Each run is a fresh interpreter, so the patching happens only in the one that imports the plugin. Run by
@@ -16,7 +16,7 @@ import pytest
 
 pytest.importorskip("pcdet")
 
-from pcdet_bevmae.compat import openpcdet  # noqa: E402
+from pcdet_bevmae.openpcdet import bridge as openpcdet  # noqa: E402
 
 if not openpcdet.available():
     pytest.skip(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}", allow_module_level=True)
@@ -87,7 +87,7 @@ dataset = HandMade(CFG, ["Vehicle"], training=True)
 loader = torch.utils.data.DataLoader(dataset, batch_size=2, shuffle=True, num_workers=0,
                                      collate_fn=dataset.collate_batch)
 batches = [batch for _ in range(2) for batch in loader]
-patched = [getattr(DatasetTemplate, name).__module__ == "pcdet_bevmae.compat.openpcdet"
+patched = [getattr(DatasetTemplate, name).__module__ == "pcdet_bevmae.openpcdet.bridge"
            for name in ("__init__", "prepare_data", "collate_batch")]
 with open(out, "wb") as f:
     pickle.dump({"patched": patched, "label_free": "_bevmae_label_free" in dataset.__dict__,

@@ -16,7 +16,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from pcdet_bevmae.datasets import EpochDistributedSampler
 from pcdet_bevmae.engine import trainer
-from pcdet_bevmae.engine.checkpoint import (
+from pcdet_bevmae.checkpoints.files import (
     checkpoint_files, find_resume_checkpoint, load_checkpoint, mid_epoch_files, prune_mid_epoch, save_checkpoint,
 )
 from pcdet_bevmae.engine.midepoch import Position, rng_state, set_rng_state
@@ -171,7 +171,7 @@ def tiny_run(ckpt_dir, masks, keeper=None, resume_from=None, epochs=2):
     fresh model, optimizer and loader resumed from that checkpoint as tools/train.py does."""
     from conftest import make_tiny_cfg
     from pcdet_bevmae.datasets.dataset import collate_batch
-    from pcdet_bevmae.engine.checkpoint import load_model_state
+    from pcdet_bevmae.checkpoints.files import load_model_state
     from pcdet_bevmae.engine.optimization import build_optimizer, build_scheduler
     from test_models import ListDataset, build_model, random_scans
 

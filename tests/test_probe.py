@@ -233,7 +233,7 @@ def _opts(**kw):
 
 
 def test_probe_keeps_the_encoder_frozen(tiny_scenes, tmp_path, one_thread):
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe import cli, run
 
     cfg = _demo_cfg(tiny_scenes)
@@ -269,7 +269,7 @@ def test_probe_keeps_the_encoder_frozen(tiny_scenes, tmp_path, one_thread):
 
 
 def test_command_line_compare(tiny_scenes, tmp_path, capsys, one_thread):
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe import cli, run
     from pcdet_bevmae.probe.features import open_frames, probe_data_config
 

@@ -75,7 +75,7 @@ def test_class_contrast_by_hand():
 def test_diagnose_end_to_end_finds_a_shifted_statistic(tiny_scenes, tmp_path, one_thread):  # noqa: F811
     """A checkpoint whose first BatchNorm's running mean is moved by 50 (running var 1): the report's shift of that
     layer is 50 / sqrt(1 + eps) away from the re-estimated mean, for masked and unmasked frames alike."""
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe import cli, finetune
 
     from pcdet_bevmae.datasets.waymo import WaymoDataset

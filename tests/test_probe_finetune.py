@@ -135,7 +135,7 @@ def test_encoder_receives_gradients_with_its_own_lr(tiny_scenes, one_thread):  #
 
 
 def test_both_inits_see_the_same_batches(tiny_scenes, tmp_path, monkeypatch, one_thread):  # noqa: F811
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
 
     setup = _setup(tiny_scenes)
     ckpt = tmp_path / "ckpt.pth"
@@ -161,7 +161,7 @@ def test_both_inits_see_the_same_batches(tiny_scenes, tmp_path, monkeypatch, one
 # ----------------------------------------------------------------------------- the command line
 
 def test_finetune_sweep_smoke(tiny_scenes, tmp_path, capsys, one_thread):  # noqa: F811
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe import cli
 
     setup = _setup(tiny_scenes)
@@ -271,7 +271,7 @@ def test_parse_encoder_rates():
 
 def test_the_grid_runs_every_init_at_every_rate_and_a_test_run_the_chosen_ones(tiny_scenes, tmp_path, monkeypatch,
                                                                                one_thread):  # noqa: F811
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
     from pcdet_bevmae.probe import cli
 
     setup = _setup(tiny_scenes)

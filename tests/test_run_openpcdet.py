@@ -1,4 +1,4 @@
-"""python -m pcdet_bevmae.compat.run_openpcdet SCRIPT: one of OpenPCDet's scripts run as `python SCRIPT` would,
+"""python -m pcdet_bevmae.openpcdet.run_scripts SCRIPT: one of OpenPCDet's scripts run as `python SCRIPT` would,
 with its folder on sys.path and OpenPCDet's numpy-scalar checkpoints readable; without OpenPCDet, the fix."""
 import json
 import os
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from pcdet_bevmae.compat import openpcdet
-from pcdet_bevmae.compat.run_openpcdet import run_script
+from pcdet_bevmae.openpcdet import bridge as openpcdet
+from pcdet_bevmae.openpcdet.run_scripts import run_script
 
 FAKE_SCRIPT = '''
 import json, sys, torch
@@ -22,7 +22,7 @@ json.dump({"argv": sys.argv, "sibling": sibling.NAME, "lr": float(state["lr"])},
 
 
 def run_module(*argv):
-    return subprocess.run([sys.executable, "-m", "pcdet_bevmae.compat.run_openpcdet", *map(str, argv)],
+    return subprocess.run([sys.executable, "-m", "pcdet_bevmae.openpcdet.run_scripts", *map(str, argv)],
                           capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), timeout=120)
 
 
@@ -47,7 +47,7 @@ def test_the_script_runs_as_python_would_run_it_and_reads_numpy_scalars(tmp_path
 
 def test_usage_and_a_missing_script():
     proc = run_module("--help")
-    assert proc.returncode == 0 and proc.stdout.startswith("usage: python -m pcdet_bevmae.compat.run_openpcdet")
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: python -m pcdet_bevmae.openpcdet.run_scripts")
     proc = run_module("nowhere/train.py", "--cfg_file", "x.yaml")
     assert proc.returncode == 1 and proc.stderr.strip().startswith("nowhere/train.py: no such file")
 

@@ -7,7 +7,7 @@ import pytest
 import spconv.pytorch as spconv
 import torch
 
-from pcdet_bevmae.compat import spconv_cpu
+from pcdet_bevmae.backends import spconv_cpu
 
 spconv_cpu.apply()  # these tests run spconv's own modules, not the package's encoders
 

@@ -7,7 +7,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 from easydict import EasyDict
 
-from pcdet_bevmae.compat import spconv_cpu
+from pcdet_bevmae.backends import spconv_cpu
 from pcdet_bevmae.models.sync_bn import CPUSyncBatchNorm, convert_sync_batchnorm
 from pcdet_bevmae.models.encoders import VoxelBackBone8x
 

@@ -15,9 +15,10 @@ import yaml
 from easydict import EasyDict
 from torch import nn
 
-from pcdet_bevmae.compat import openpcdet, openpcdet_train
+from pcdet_bevmae.openpcdet import bridge as openpcdet
+from pcdet_bevmae.openpcdet import train as openpcdet_train
 from pcdet_bevmae.config import cfg_from_yaml_file
-from pcdet_bevmae.engine.checkpoint import checkpoint_state, load_model_state, save_checkpoint
+from pcdet_bevmae.checkpoints.files import checkpoint_state, load_model_state, save_checkpoint
 from pcdet_bevmae.models import BACKBONES_3D, BEVMAE, build_network
 from pcdet_bevmae.models.vfe import MeanVFE
 from pcdet_bevmae.probe import features as probe_features

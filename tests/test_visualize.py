@@ -232,7 +232,7 @@ def without_base_keys(node):
 
 @pytest.mark.parametrize("variant", ["bev", "voxel"])
 def test_visualize_cli_writes_a_png(variant, tmp_path, one_thread):
-    from pcdet_bevmae.engine.checkpoint import checkpoint_state, save_checkpoint
+    from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
 
     cfg = make_tiny_cfg(ratio=0.5) if variant == "bev" else tiny_voxel_cfg(ratio=0.5)
     cfg_file = tmp_path / "tiny.yaml"

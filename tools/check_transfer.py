@@ -26,8 +26,8 @@ except ImportError:  # run from a checkout without `pip install -e .`
 
 from pcdet_bevmae.version import add_version_flag  # noqa: E402
 
-from pcdet_bevmae.compat.openpcdet import check_transfer
-from pcdet_bevmae.engine.checkpoint import CheckpointError
+from pcdet_bevmae.openpcdet.bridge import check_transfer
+from pcdet_bevmae.checkpoints.files import CheckpointError
 from pcdet_bevmae.transfer import TransferError
 
 

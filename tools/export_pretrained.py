@@ -30,7 +30,7 @@ except ImportError:  # run from a checkout without `pip install -e .`
 
 from pcdet_bevmae.version import add_version_flag  # noqa: E402
 
-from pcdet_bevmae.engine.checkpoint import CheckpointError
+from pcdet_bevmae.checkpoints.files import CheckpointError
 from pcdet_bevmae.transfer import TransferError, export_backbone, parse_feature_list
 
 

@@ -9,7 +9,7 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pcdet_bevmae.compat.openpcdet_train import main
+from pcdet_bevmae.openpcdet.train import main
 
 if __name__ == "__main__":
     warnings.filterwarnings("ignore", category=UserWarning, module="spconv")

@@ -60,7 +60,7 @@ def main(argv=None):
     import torch
 
     from pcdet_bevmae.datasets.dataset import collate_batch
-    from pcdet_bevmae.engine.checkpoint import load_checkpoint, load_model_state
+    from pcdet_bevmae.checkpoints.files import load_checkpoint, load_model_state
     from pcdet_bevmae.engine.trainer import load_data_to_device
     from pcdet_bevmae.models import build_network
     from pcdet_bevmae.schema import load_config_or_exit

@@ -10,7 +10,7 @@ import signal
 import threading
 import time
 
-from .dist import flags_by_rank
+from ..backends.dist import flags_by_rank
 
 # sysexits.h's EX_TEMPFAIL, "a temporary failure; retry later": not 0 (the run is not finished), not 1 (a training
 # error), not 2 (a usage error), not 128 + N (killed by signal N). torchrun restarts on any non-zero exit while

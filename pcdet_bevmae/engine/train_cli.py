@@ -26,8 +26,8 @@ from ..models.sync_bn import convert_sync_batchnorm
 from ..schema import load_config, validate_config
 from ..transfer.load import load_pretrained
 from ..version import add_version_flag
-from .checkpoint import find_resume_checkpoint, load_checkpoint, load_model_state
-from .dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
+from ..checkpoints.files import find_resume_checkpoint, load_checkpoint, load_model_state
+from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from .midepoch import Position
 from .optimization import build_optimizer, build_scheduler
 from .preemption import RESTART_EXIT_CODE, Keeper, Preempted, StopSignals, add_flags, parse_signals
@@ -107,7 +107,7 @@ def load_training_config(parser, argv):
     try:
         cfg = load_config(args.cfg_file, args.set_cfgs, validate=False)
         if cfg.MODEL.NAME not in MASKING_STEPS:
-            from ..compat.openpcdet_train import hand_detector_config_to_openpcdet
+            from ..openpcdet.train import hand_detector_config_to_openpcdet
             hand_detector_config_to_openpcdet(cfg, args.cfg_file, argv)
         if unknown:
             parser.error(f"unrecognized arguments: {' '.join(unknown)}")

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 import tqdm
 
-from .checkpoint import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
-from .dist import barrier, flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from ..checkpoints.files import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
+from ..backends.dist import barrier, flagged_ranks, gather_objects, is_distributed, sum_over_ranks
 from .midepoch import EpochProgress
 from .optimization import current_lr, scheduler_for_epoch
 from .preemption import Keeper, Preempted

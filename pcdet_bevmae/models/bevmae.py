@@ -3,7 +3,7 @@ import torch
 import torch.distributed as dist
 import torch.nn as nn
 
-from ..compat import spconv_cpu
+from ..backends import spconv_cpu
 from ..defaults import LOSS_DEFAULTS
 from .losses import density_loss, masked_chamfer
 

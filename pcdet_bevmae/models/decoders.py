@@ -23,7 +23,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from ..compat import spconv_cpu
+from ..backends import spconv_cpu
 from ..defaults import DECODER_DEFAULTS, DECODER_TYPES, TRANSFORMER_DEFAULTS
 from .support_batchnorm import SupportBatchNorm
 from .sync_bn import synchronizes

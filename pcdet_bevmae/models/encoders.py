@@ -9,7 +9,7 @@ from functools import partial
 import spconv.pytorch as spconv
 import torch.nn as nn
 
-from ..compat import spconv_cpu
+from ..backends import spconv_cpu
 
 
 # OpenPCDet's encoder BatchNorm; the VoxelMAE decoder's layers use the same.

@@ -35,7 +35,7 @@ import spconv.pytorch as spconv
 import torch
 import torch.nn as nn
 
-from ..compat import spconv_cpu
+from ..backends import spconv_cpu
 from ..defaults import VOXEL_DECODER_DEFAULTS
 from .bevmae import BEVMAE
 from .encoders import BN_EPS, BN_MOMENTUM

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..config import project_root
 from ..version import __version__
-from ..engine.checkpoint import CheckpointError
+from ..checkpoints.files import CheckpointError
 from .features import ProbeError
 from .run import ProbeSetup, format_table, log, mean_and_std, paired_difference, run_encoder, summarize
 

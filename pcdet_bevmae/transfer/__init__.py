@@ -9,13 +9,13 @@
   request (tools/export_pretrained.py); features.py names those channels.
 - encoder.py: which encoder a state dict holds, and the hints that say why one does not fit a detector.
 
-Which weights load, and how, is decided once, by `engine.weights.plan_transfer` (names, shapes, spconv 1.x
-layouts) and applied in memory by `engine.weights.apply_plan`; encoder.py holds the one table of encoder prefixes.
+Which weights load, and how, is decided once, by `checkpoints.weights.plan_transfer` (names, shapes, spconv 1.x
+layouts) and applied in memory by `checkpoints.weights.apply_plan`; encoder.py holds the one table of encoder prefixes.
 
-Nothing here imports OpenPCDet or `compat`: the VFE / encoder classes come from the caller
-(`compat.openpcdet.encoder_classes` picks OpenPCDet's when it is installed, else the project's).
+Nothing here imports OpenPCDet or the bridge (`openpcdet/`): the VFE / encoder classes come from the caller
+(`openpcdet.bridge.encoder_classes` picks OpenPCDet's when it is installed, else the project's).
 """
-from ..engine.weights import (SPCONV1_TO_KRSC, SPCONV1_TO_NATIVE, KeyPlan, TransferPlan, apply_plan,
+from ..checkpoints.weights import (SPCONV1_TO_KRSC, SPCONV1_TO_NATIVE, KeyPlan, TransferPlan, apply_plan,
                               convert_spconv1, plan_transfer, spconv_weight_keys)
 from .check import EncoderStub, build_encoder, check_transfer, project_registries
 from .encoder import (BEV_ENCODER_PREFIXES, ENCODER_PREFIXES, FIRST_LAYER_KEY, XYZ, PretrainedLoadError,

@@ -2,8 +2,8 @@
 from torch import nn
 
 from ..config import ConfigError
-from ..engine.checkpoint import load_checkpoint
-from ..engine.weights import plan_transfer, spconv_weight_keys
+from ..checkpoints.files import load_checkpoint
+from ..checkpoints.weights import plan_transfer, spconv_weight_keys
 from ..geometry import GeometryError, grid_of
 from .encoder import (ENCODER_PREFIXES, FIRST_LAYER_KEY, TransferError, describe_encoder, format_encoder, group_keys,
                       input_channel_order, mismatch_hints)
@@ -56,7 +56,7 @@ def _registries(builder):
     if isinstance(builder, (tuple, list)) and len(builder) == 3:
         return tuple(builder)
     raise TransferError(f"builder {builder!r}: 'project', or (vfe classes, backbone_3d classes, source name); "
-                        "OpenPCDet's classes come from pcdet_bevmae.compat.openpcdet.encoder_classes")
+                        "OpenPCDet's classes come from pcdet_bevmae.openpcdet.bridge.encoder_classes")
 
 
 def _known_features(ckpt, state):
@@ -145,7 +145,7 @@ def check_transfer(ckpt, cfg_file, base_dir=None, builder="project", out=print, 
     weight would be updated, 1 otherwise.
 
     `builder` is "project" (the project's encoder classes) or (vfe classes, backbone_3d classes, source name);
-    `compat.openpcdet.check_transfer` also takes "auto" and "openpcdet".
+    `openpcdet.bridge.check_transfer` also takes "auto" and "openpcdet".
     """
     det_cfg = load_detector_config(cfg_file, base_dir)
     vfe_classes, backbone_classes, source = _registries(builder)

@@ -1,7 +1,7 @@
 """What an encoder state dict holds, and why a checkpoint's encoder does not fit a detector's."""
 from collections import Counter
 
-from ..engine.weights import shape_of, top_module
+from ..checkpoints.weights import shape_of, top_module
 from ..models.encoders import FIRST_LAYER_CHANNELS
 
 # The top-level modules of a detector's encoder (what fine-tuning must load), and with its BEV map (what the

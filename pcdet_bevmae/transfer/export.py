@@ -3,8 +3,8 @@ from collections import OrderedDict
 
 import torch
 
-from ..engine.checkpoint import load_checkpoint, save_checkpoint
-from ..engine.weights import top_module
+from ..checkpoints.files import load_checkpoint, save_checkpoint
+from ..checkpoints.weights import top_module
 from ..models.encoders import FIRST_LAYER_CHANNELS
 from ..version import __version__
 from .encoder import (FIRST_LAYER_KEY, XYZ, TransferError, describe_encoder, format_encoder, group_keys,

@@ -3,7 +3,7 @@ import os
 from pathlib import Path
 
 from ..config import ConfigError, cfg_from_yaml_file, project_root
-from ..engine.provenance import config_features
+from ..checkpoints.provenance import config_features
 from ..schema import apply_columns
 from .encoder import TransferError, describe_encoder
 

@@ -1,16 +1,16 @@
-"""The one loader of pre-trained weights: read a file, plan through `engine.weights.plan_transfer`, report,
+"""The one loader of pre-trained weights: read a file, plan through `checkpoints.weights.plan_transfer`, report,
 refuse or apply, by a policy.
 
 Every load of pre-trained weights goes through `load_pretrained`: tools/train.py --pretrained_model (report), a
 detector fine-tuned through OpenPCDet (strict, or report with MODEL.PRETRAINED_STRICT: False) and the probe's
-encoder (encoder-only). A resume is not a pre-trained load: `engine.checkpoint.load_model_state`.
+encoder (encoder-only). A resume is not a pre-trained load: `checkpoints.files.load_model_state`.
 """
 import logging
 import os
 from dataclasses import dataclass, field
 
-from ..engine.checkpoint import read_weights
-from ..engine.weights import apply_plan, plan_transfer, spconv_weight_keys, top_module, unwrap_model
+from ..checkpoints.files import read_weights
+from ..checkpoints.weights import apply_plan, plan_transfer, spconv_weight_keys, top_module, unwrap_model
 from .encoder import BACKBONE_PREFIX, ENCODER_PREFIXES, PretrainedLoadError, encoder_prefixes_of, mismatch_hints
 
 _LOG = logging.getLogger(__name__)

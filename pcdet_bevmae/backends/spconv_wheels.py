@@ -111,12 +111,12 @@ def check_single_spconv(distributions=None, cuda_version=None):
 
 
 def main(argv=None):
-    """`python pcdet_bevmae/compat/spconv_wheels.py --extra | --wheel`: the spconv extra (cpu, cu124, ...) or wheel
+    """`python pcdet_bevmae/backends/spconv_wheels.py --extra | --wheel`: the spconv extra (cpu, cu124, ...) or wheel
     for the torch this Python imports; the Makefile's SPCONV_EXTRA=auto. A note goes to stderr; exit 1 when no
     wheel fits."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv not in (["--extra"], ["--wheel"]):
-        print("usage: python pcdet_bevmae/compat/spconv_wheels.py --extra | --wheel", file=sys.stderr)
+        print("usage: python pcdet_bevmae/backends/spconv_wheels.py --extra | --wheel", file=sys.stderr)
         return 2
     try:
         extra, note = spconv_extra_for_torch(torch_cuda_version())
@@ -130,6 +130,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    # Run as a file: its folder (this package's compat/) is sys.path[0]; leave it out before torch imports.
+    # Run as a file: its folder (this package's backends/) is sys.path[0]; leave it out before torch imports.
     sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
     sys.exit(main())

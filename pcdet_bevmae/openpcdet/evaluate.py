@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from ..version import version_requested, version_text
-from .openpcdet_train import (HandOffError, _opc_cfg_path, _split, batch_flag_value, openpcdet_tools_dir,
+from .train import (HandOffError, _opc_cfg_path, _split, batch_flag_value, openpcdet_tools_dir,
                               run_openpcdet_script)
 
 _PATHS = ("--cfg_file", "--ckpt", "--ckpt_dir")
@@ -65,8 +65,8 @@ def openpcdet_test_argv(argv, tools_dir, env=None, gpus_per_node=None, notes=Non
 
 
 def main(argv=None):
-    from ..engine.checkpoint import numpy_scalars_allowed
-    from . import openpcdet
+    from ..checkpoints.files import numpy_scalars_allowed
+    from . import bridge as openpcdet
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if version_requested(argv):

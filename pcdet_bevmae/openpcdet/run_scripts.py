@@ -1,6 +1,6 @@
 """Run one of OpenPCDet's own scripts with the plugin registered:
 
-    python -m pcdet_bevmae.compat.run_openpcdet ../OpenPCDet/tools/train.py --cfg_file cfgs/waymo/bevmae_pretrain.yaml
+    python -m pcdet_bevmae.openpcdet.run_scripts ../OpenPCDet/tools/train.py --cfg_file cfgs/waymo/bevmae_pretrain.yaml
 
 It runs SCRIPT as `python SCRIPT FLAGS` would, from the working directory (so a pre-training config's
 `_BASE_CONFIG_: cfgs/dataset_configs/...` and `DATA_PATH: data/...` resolve in this repository when run from its
@@ -15,13 +15,13 @@ import runpy
 import sys
 from pathlib import Path
 
-USAGE = "usage: python -m pcdet_bevmae.compat.run_openpcdet OPENPCDET/tools/SCRIPT.py [its flags ...]"
+USAGE = "usage: python -m pcdet_bevmae.openpcdet.run_scripts OPENPCDET/tools/SCRIPT.py [its flags ...]"
 
 
 def run_script(script, argv):
     """`python script argv` in this process: its folder first on sys.path (OpenPCDet's tools import their
     siblings: _init_path, test, train_utils), numpy scalars allowed in torch.load."""
-    from ..engine.checkpoint import numpy_scalars_allowed
+    from ..checkpoints.files import numpy_scalars_allowed
 
     script = Path(script)
     saved = list(sys.argv), list(sys.path)
@@ -36,7 +36,7 @@ def run_script(script, argv):
 
 
 def main(argv=None):
-    from . import openpcdet
+    from . import bridge as openpcdet
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):

@@ -24,7 +24,7 @@ from pathlib import Path
 from ..config import ConfigError
 from ..defaults import DETECTOR_DEFAULTS, MASKING_STEPS
 from ..version import add_version_flag
-from . import spconv_cpu
+from ..backends import spconv_cpu
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",
@@ -48,7 +48,7 @@ class HandOffError(RuntimeError):
 
 def openpcdet_tools_dir():
     """OpenPCDet's tools/ folder (holding train.py): $OPENPCDET_ROOT/tools, else next to the pcdet package."""
-    from .openpcdet import pcdet_package_dir
+    from .bridge import pcdet_package_dir
 
     candidates = []
     if os.environ.get("OPENPCDET_ROOT"):
@@ -226,8 +226,8 @@ def run_openpcdet_script(tools_dir, argv, script="train.py"):
 def hand_off(cfg, cfg_file, argv=None, tools_dir=None, script="train.py", out=print):
     """Train the detector config `cfg_file` with OpenPCDet's training script, plugin registered and the
     pre-trained weights loading through the reporting loader. Returns 0 when training finished."""
-    from ..engine.checkpoint import numpy_scalars_allowed
-    from . import openpcdet
+    from ..checkpoints.files import numpy_scalars_allowed
+    from . import bridge as openpcdet
 
     if not openpcdet.available():
         raise HandOffError(f"OpenPCDet is installed but not usable: {openpcdet.unavailable_reason()}")
@@ -258,7 +258,7 @@ def hand_detector_config_to_openpcdet(cfg, cfg_file, argv):
 
     Raises SystemExit naming `cfg_file`: with the exit code of the training, with the reason it could not
     start, or, without OpenPCDet, with how to install it."""
-    from .openpcdet import pcdet_importable
+    from .bridge import pcdet_importable
 
     if not pcdet_importable():
         raise SystemExit(
