@@ -34,6 +34,7 @@ Data (DATA_CONFIG, every dataset):
     SEED: 0                       base seed of the per-sample random streams when the dataset is built outside
                                   tools/train.py (which sets it from --seed)
     DROP_REPEATED_SWEEPS: False   NuScenesDataset: drop the repeated sweeps of a scene's first frames
+    VERSION: v1.0-trainval        NuScenesDataset (OpenPCDet's key): the folder under DATA_PATH holding the infos
     FOV_POINTS_ONLY: True         KittiDataset (OpenPCDet's key): keep the points inside camera 2's image
     IMAGE_SHAPE: [375, 1242]      KittiDataset: (height, width) of camera 2's image for frames without image_2/<id>.png
                                   or an info giving it
@@ -111,6 +112,7 @@ PICTURE_DEFAULTS = {"BEV_PICTURE_INTERVAL": 200}
 
 FOLDER_DEFAULTS = {"COLUMNS": None, "SUFFIXES": [".bin", ".npy"]}
 DATA_DEFAULTS = {"MAX_BAD_SAMPLE_FRACTION": 0.1, "SEED": 0, "DROP_REPEATED_SWEEPS": False}
+NUSCENES_DEFAULTS = {"VERSION": "v1.0-trainval"}
 KITTI_DEFAULTS = {"FOV_POINTS_ONLY": True, "IMAGE_SHAPE": [375, 1242], "READ_LABELS": False}
 SOURCE_DEFAULTS = {"WEIGHT": 1.0}
 DETECTOR_DEFAULTS = {"PRETRAINED_STRICT": True}

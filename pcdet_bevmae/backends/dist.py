@@ -52,7 +52,20 @@ def init_distributed(launcher, tcp_port=18888, local_rank=None, timeout_s=1800):
 
 
 def is_distributed():
+    """The one test of whether this process is one rank of a running torch.distributed job."""
     return dist.is_available() and dist.is_initialized()
+
+
+def world_size():
+    """The number of ranks (1 without distribution)."""
+    return dist.get_world_size() if is_distributed() else 1
+
+
+def all_reduce_sum_(tensor):
+    """Sum `tensor` over all ranks in place (unchanged without distribution); returns it."""
+    if is_distributed():
+        dist.all_reduce(tensor)
+    return tensor
 
 
 def max_parameter_spread(model):

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
-from ..defaults import DATA_DEFAULTS
+from ..defaults import DATA_DEFAULTS, NUSCENES_DEFAULTS
 from ..processor.sample_rng import STREAM_SWEEPS
 from .dataset import PretrainDataset
 from .io import load_scan, source_columns
@@ -55,7 +55,7 @@ def choose_sweeps(num_sweeps, max_sweeps, rng):
 class NuScenesDataset(PretrainDataset):
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
-        self.version = dataset_cfg.get("VERSION", "v1.0-trainval")
+        self.version = dataset_cfg.get("VERSION", NUSCENES_DEFAULTS["VERSION"])
         self.data_root = self.root_path / self.version
         self.max_sweeps = int(dataset_cfg.get("MAX_SWEEPS", 1))
         if self.max_sweeps < 1:

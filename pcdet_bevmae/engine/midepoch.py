@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..checkpoints.files import checkpoint_state, mid_epoch_path, prune_mid_epoch, save_checkpoint
 from ..backends.dist import barrier, gather_objects, sum_over_ranks
+from ..checkpoints.files import checkpoint_state, mid_epoch_path, prune_mid_epoch, save_checkpoint
 from .preemption import Keeper, Preempted
 
 

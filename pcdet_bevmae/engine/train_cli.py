@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
+from ..checkpoints.files import find_resume_checkpoint, load_checkpoint, load_model_state
 from ..config import ConfigError, log_config_to_file, project_root
 from ..defaults import DATA_DEFAULTS, MASKING_STEPS
 from ..models.amp import keep_input_layer_fp32, training_amp
@@ -26,8 +28,6 @@ from ..models.sync_bn import convert_sync_batchnorm
 from ..schema import load_config, validate_config
 from ..transfer.load import load_pretrained
 from ..version import add_version_flag
-from ..checkpoints.files import find_resume_checkpoint, load_checkpoint, load_model_state
-from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from .midepoch import Position
 from .optimization import build_optimizer, build_scheduler
 from .preemption import RESTART_EXIT_CODE, Keeper, Preempted, StopSignals, add_flags, parse_signals

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 import tqdm
 
-from ..checkpoints.files import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
 from ..backends.dist import barrier, flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from ..checkpoints.files import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
+from ..checkpoints.weights import unwrap_model
 from .midepoch import EpochProgress
 from .optimization import current_lr, scheduler_for_epoch
 from .preemption import Keeper, Preempted
@@ -119,7 +120,7 @@ def _optimizer_step(model, optimizer, loss, scaler, grad_clip):
         scaler.update()
     else:
         optimizer.step()
-    getattr(model, "module", model).update_global_step()
+    unwrap_model(model).update_global_step()
     return grad_norm
 
 

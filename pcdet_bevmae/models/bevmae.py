@@ -1,9 +1,9 @@
 """The BEVMAE pre-training network: stock VFE / encoder / HeightCompression, then the BEV-MAE decoder."""
 import torch
-import torch.distributed as dist
 import torch.nn as nn
 
 from ..backends import spconv_cpu
+from ..backends.dist import all_reduce_sum_, world_size
 from ..defaults import LOSS_DEFAULTS
 from .losses import density_loss, masked_chamfer
 
@@ -100,11 +100,10 @@ class BEVMAE(nn.Module):
     def _cross_rank_scale(num_cells, device):
         """Factor turning this rank's per-cell mean into its share of the mean over all ranks' cells, so that
         DDP's gradient averaging gives the same step as one process with the whole batch."""
-        if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        if world_size() == 1:
             return 1.0
-        total = torch.tensor([float(num_cells)], device=device)
-        dist.all_reduce(total)
-        return num_cells * dist.get_world_size() / max(total.item(), 1.0)
+        total = all_reduce_sum_(torch.tensor([float(num_cells)], device=device))
+        return num_cells * world_size() / max(total.item(), 1.0)
 
     def get_training_loss(self, batch_dict):
         # one row per masked cell in whichever head is on

@@ -14,13 +14,12 @@ dL/dy needs are summed over the ranks, as a synchronised BatchNorm of the dense 
 dL/dbias stay this rank's (DDP averages them).
 """
 import torch
-import torch.distributed as dist
+
+from ..backends.dist import all_reduce_sum_
 
 
 def _sum_over_ranks(tensor, synchronized):
-    if synchronized:
-        dist.all_reduce(tensor)
-    return tensor
+    return all_reduce_sum_(tensor) if synchronized else tensor
 
 
 class SupportBatchNorm(torch.autograd.Function):

@@ -5,8 +5,9 @@ differentiable all-reduce instead (also used by the sparse decoder's BatchNorm, 
 so checkpoints are unchanged.
 """
 import torch
-import torch.distributed as dist
 import torch.nn as nn
+
+from ..backends.dist import all_reduce_sum_, world_size
 
 
 class _AllReduceSum(torch.autograd.Function):
@@ -14,26 +15,16 @@ class _AllReduceSum(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, tensor):
-        tensor = tensor.clone()
-        dist.all_reduce(tensor)
-        return tensor
+        return all_reduce_sum_(tensor.clone())
 
     @staticmethod
     def backward(ctx, grad):
-        grad = grad.clone()
-        dist.all_reduce(grad)
-        return grad
-
-
-def all_reduce_sum(tensor):
-    """Differentiable sum of `tensor` over all ranks."""
-    return _AllReduceSum.apply(tensor)
+        return all_reduce_sum_(grad.clone())
 
 
 def synchronizes(bn):
     """Whether `bn` is a synchronised BatchNorm (torch's or ours) in a running job of several ranks."""
-    return isinstance(bn, (nn.SyncBatchNorm, CPUSyncBatchNorm)) and bn.training and dist.is_available() \
-        and dist.is_initialized() and dist.get_world_size() > 1
+    return isinstance(bn, (nn.SyncBatchNorm, CPUSyncBatchNorm)) and bn.training and world_size() > 1
 
 
 class CPUSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
@@ -42,7 +33,7 @@ class CPUSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
             raise ValueError(f"expected at least 2-D input, got {input.dim()}-D")
 
     def forward(self, input):
-        if not (self.training and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1):
+        if not (self.training and world_size() > 1):
             return nn.functional.batch_norm(
                 input, self.running_mean, self.running_var, self.weight, self.bias,
                 self.training or not self.track_running_stats, self.momentum, self.eps)

@@ -25,8 +25,8 @@ import math
 
 import numpy as np
 import torch
-import torch.distributed as dist
 
+from ..backends.dist import world_size
 from ..defaults import DATA_DEFAULTS
 from ..processor.sample_rng import STREAM_HOST_NUMPY, make_rng_key
 
@@ -70,11 +70,7 @@ class SampleIdentity:
 def attach(dataset, dataset_cfg):
     """Give a BEV-MAE dataset its identity (seed from DATA_CONFIG.SEED) and wrap its class's `__getitem__`."""
     seed = dataset_cfg.get("SEED", DATA_DEFAULTS["SEED"]) if hasattr(dataset_cfg, "get") else DATA_DEFAULTS["SEED"]
-    setattr(dataset, ATTR, SampleIdentity(type(dataset), seed, world_size=_world_size()))
-
-
-def _world_size():
-    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
+    setattr(dataset, ATTR, SampleIdentity(type(dataset), seed, world_size=world_size()))
 
 
 def set_epoch(dataset, epoch):

@@ -21,10 +21,10 @@ import runpy
 import sys
 from pathlib import Path
 
+from ..backends import spconv_cpu
 from ..config import ConfigError
 from ..defaults import DETECTOR_DEFAULTS, MASKING_STEPS
 from ..version import add_version_flag
-from ..backends import spconv_cpu
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
 _VALUE_FLAGS = {"--cfg_file", "--batch_size", "--epochs", "--workers", "--extra_tag", "--ckpt", "--pretrained_model",

@@ -28,7 +28,7 @@ import torch
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
 from ..datasets.io import file_sha256
-from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS
+from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS, NUSCENES_DEFAULTS
 from ..engine.trainer import load_data_to_device
 from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
 from ..transfer.load import load_pretrained
@@ -122,7 +122,7 @@ def _nuscenes_dataset(data_cfg, files):
 
 
 def _nonempty_info_files(data_cfg, mode):
-    root = Path(data_cfg.DATA_PATH) / data_cfg.get("VERSION", "v1.0-trainval")
+    root = Path(data_cfg.DATA_PATH) / data_cfg.get("VERSION", NUSCENES_DEFAULTS["VERSION"])
     found = []
     for name in data_cfg.INFO_PATH.get(mode, []):
         path = root / name

@@ -7,6 +7,7 @@ from contextlib import contextmanager
 
 import torch
 
+from ..checkpoints.weights import unwrap_model
 from .bev_picture import MissingVizExtra, bev_layers, draw_bev, figure_rgb, require_matplotlib
 
 TB_TAG = "train/bev_picture"
@@ -36,7 +37,7 @@ class TrainingPicture:
         if not self.due(iteration):
             yield
             return
-        inner = getattr(model, "module", model)   # DDP may hand the inner model a copy of the batch
+        inner = unwrap_model(model)   # DDP may hand the inner model a copy of the batch
 
         def keep(module, args, output):
             self._batch = args[0]
