@@ -7,9 +7,10 @@ for a checkpoint, `resume` continues an epoch from one: the rest of the same ord
 import math
 import signal
 
-import numpy as np
 import torch
 from torch.utils.data import DistributedSampler
+
+from ..processor.sample_rng import seed_global_rngs
 
 
 def _pad(order, size):
@@ -98,7 +99,6 @@ class EpochDistributedSampler(DistributedSampler):
 def worker_init(worker_id, seed, ignore_signals=()):
     """DataLoader worker start-up: numpy's and torch's global seeds, and the stop signals ignored (the main
     process finishes its step and then ends its workers; slurm signals every process of a task)."""
-    np.random.seed(seed + worker_id)
-    torch.manual_seed(seed + worker_id)
+    seed_global_rngs(seed + worker_id, libraries=("numpy", "torch"))
     for signum in ignore_signals:
         signal.signal(signum, signal.SIG_IGN)

@@ -8,7 +8,6 @@ import argparse
 import datetime
 import logging
 import os
-import random
 import shutil
 import sys
 import warnings
@@ -16,7 +15,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
@@ -25,6 +23,7 @@ from ..config import ConfigError, log_config_to_file, project_root
 from ..defaults import DATA_DEFAULTS, MASKING_STEPS
 from ..models.amp import keep_input_layer_fp32, training_amp
 from ..models.sync_bn import convert_sync_batchnorm
+from ..processor.sample_rng import seed_global_rngs
 from ..schema import load_config, validate_config
 from ..transfer.load import load_pretrained
 from ..version import add_version_flag
@@ -92,9 +91,7 @@ def create_logger(log_file, rank):
 
 
 def set_random_seed(seed):
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
+    seed_global_rngs(seed)
     torch.backends.cudnn.deterministic = True
     torch.backends.cudnn.benchmark = False
 

@@ -28,7 +28,7 @@ import torch
 
 from ..backends.dist import world_size
 from ..defaults import DATA_DEFAULTS
-from ..processor.sample_rng import STREAM_HOST_NUMPY, make_rng_key
+from ..processor.sample_rng import STREAM_HOST_NUMPY, make_rng_key, seed_global_rngs
 
 ATTR = "_bevmae_identity"
 MAX_WORKERS = 256
@@ -122,7 +122,7 @@ def wrap_getitem(cls):
             epoch = identity.epoch if identity.epoch is not None else identity.counted_epoch(len(self))
         identity.current_key = make_rng_key(identity.seed, *_epoch_and_frame(self, epoch, index))
         outside = np.random.get_state()
-        np.random.seed(host_numpy_seed(identity.current_key))
+        seed_global_rngs(host_numpy_seed(identity.current_key), libraries=("numpy",))
         try:
             return original(self, index)
         finally:

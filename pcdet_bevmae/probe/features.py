@@ -30,6 +30,7 @@ from ..datasets.dataset import collate_batch
 from ..datasets.io import file_sha256
 from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS, NUSCENES_DEFAULTS
 from ..engine.trainer import load_data_to_device
+from ..processor.sample_rng import seed_global_rngs
 from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
 from ..transfer.load import load_pretrained
 
@@ -218,7 +219,7 @@ def build_probe_model(cfg, dataset, seed=0):
     its weights depend on the seed alone)."""
     from ..models import build_network
 
-    torch.manual_seed(seed)
+    seed_global_rngs(seed, libraries=("torch",))
     return build_network(cfg.MODEL, num_class=len(cfg.CLASS_NAMES), dataset=dataset)
 
 

@@ -26,6 +26,7 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
+from ..processor.sample_rng import seed_global_rngs
 from .augment import GridSymmetries
 from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_probe_encoder
 from .head import ProbeHead, batch_centers, probe_loss
@@ -205,7 +206,7 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
     """One fine-tuning run; returns the evaluation dict (ap, mean, probe_map) plus losses and timings."""
     start = time.time()
     num_classes = len(class_names)
-    torch.manual_seed(seed)
+    seed_global_rngs(seed, libraries=("torch",))
     head = ProbeHead(modules[-1].num_bev_features, num_classes, hidden=opts.hidden,
                      predict_offset=not opts.no_offset, predict_box=not getattr(opts, "no_box", False))
     net = FinetuneNet(modules, head)

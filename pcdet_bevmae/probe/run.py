@@ -13,6 +13,7 @@ import torch
 
 from ..defaults import ENCODER_STRIDES
 from ..geometry import BevCells
+from ..processor.sample_rng import seed_global_rngs
 from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_probe_encoder, open_frames, probe_data_config)
 from .head import ProbeHead, batch_centers, probe_loss
@@ -42,7 +43,7 @@ def truths_of(targets, num_classes):
 def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_size=4, hidden=64,
                predict_offset=True, predict_box=False):
     """A ProbeHead trained on cached features [N, C, H, W]; returns (head, per-epoch mean losses)."""
-    torch.manual_seed(seed)
+    seed_global_rngs(seed, libraries=("torch",))
     head = ProbeHead(features.shape[1], num_classes, hidden=hidden, predict_offset=predict_offset,
                      predict_box=predict_box)
     head.set_normalization(features.mean(dim=(0, 2, 3)), features.std(dim=(0, 2, 3)))

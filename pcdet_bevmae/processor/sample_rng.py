@@ -24,6 +24,21 @@ STREAM_SOURCE_SWEEPS = 103  # CombinedDataset: a source's sweep subset
 SOURCE_STREAMS = {STREAM_SWEEPS: STREAM_SOURCE_SWEEPS}
 
 
+def seed_global_rngs(seed, libraries=("random", "numpy", "torch")):
+    """Seed the process-wide generators of `libraries` (Python's `random`, numpy's legacy global state, torch's
+    default generator) with `seed`: the one place a global seed is set. Per-sample draws never use these."""
+    if "random" in libraries:
+        import random
+
+        random.seed(seed)
+    if "numpy" in libraries:
+        np.random.seed(seed)
+    if "torch" in libraries:
+        import torch
+
+        torch.manual_seed(seed)
+
+
 def make_rng_key(seed, epoch, index):
     return (int(seed), int(epoch), int(index))
 
