@@ -127,7 +127,7 @@ test: test-core test-openpcdet
 
 # Without OpenPCDet, whatever the environment says about it (OPENPCDET_SRC is test-openpcdet's).
 test-core: $(VENV)/.installed-test
-	env -u OPENPCDET_SRC OMP_NUM_THREADS=1 $(PY) -m pytest -q tests --ignore-glob='tests/test_openpcdet_*.py'
+	env -u OPENPCDET_SRC OMP_NUM_THREADS=1 $(PY) -m pytest -q --durations=15 tests --ignore-glob='tests/test_openpcdet_*.py'
 
 # The tests inside OpenPCDet (tests/test_openpcdet_*.py); a skipped test fails this step.
 test-openpcdet: $(VENV)/.installed-openpcdet
