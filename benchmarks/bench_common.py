@@ -1,7 +1,8 @@
 """Helpers every benchmark script shares: a pinned thread count, a warning when the machine is busy,
-min / median / max, and the peak memory of a call (RSS on CPU, allocated memory on CUDA).
+min / median / max, the peak memory of a call (RSS on CPU, allocated memory on CUDA), and a part of a
+DataProcessor's queue run on its own (to time the steps apart).
 
-    from bench_common import pin_threads, load_warning, spread, Meter
+    from bench_common import pin_threads, load_warning, spread, Meter, run_processor_steps
 """
 import ctypes
 import os
@@ -179,3 +180,25 @@ def tensor_peak(fn):
     with live:
         fn()
     return live.peak
+
+
+def step_names(processor):
+    """The names of a DataProcessor's steps, in queue order (each step is a partial of the named function)."""
+    return [step.func.__name__ for step in processor.data_processor_queue]
+
+
+def run_processor_steps(processor, data_dict, start=None, stop_before=None):
+    """Run a DataProcessor's steps from `start` (a step name, included; default the first) up to `stop_before`
+    (excluded; default: to the end)."""
+    names = step_names(processor)
+
+    def position(name, default):
+        if name is None:
+            return default
+        if name not in names:
+            raise ValueError(f"DATA_PROCESSOR has no step {name!r}; its steps: {names}")
+        return names.index(name)
+
+    for step in processor.data_processor_queue[position(start, 0):position(stop_before, len(names))]:
+        data_dict = step(data_dict=data_dict)
+    return data_dict

@@ -16,7 +16,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_common import add_threads_arg, load_warning, pin_threads  # noqa: E402
+from bench_common import add_threads_arg, load_warning, pin_threads, run_processor_steps  # noqa: E402
 from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.schema import load_config  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset  # noqa: E402
@@ -56,15 +56,15 @@ def time_frame(dataset, index):
 
     processor = dataset.data_processor
     t = time.perf_counter()
-    data = processor.forward(data, stop_before="transform_points_to_voxels")
+    data = run_processor_steps(processor, data, stop_before="transform_points_to_voxels")
     stages["range + shuffle"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    data = processor.forward(data, start="transform_points_to_voxels", stop_before="bev_mae_masking")
+    data = run_processor_steps(processor, data, start="transform_points_to_voxels", stop_before="bev_mae_masking")
     stages["voxelize"] = time.perf_counter() - t
 
     t = time.perf_counter()
-    data = processor.forward(data, start="bev_mae_masking")
+    data = run_processor_steps(processor, data, start="bev_mae_masking")
     stages["mask + targets"] = time.perf_counter() - t
     return stages, len(data["points"]), len(data["voxels"])
 

@@ -347,9 +347,10 @@ def child_encoder(args, frames, device):
     from pcdet_bevmae.engine.trainer import load_data_to_device
     from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key
     from pcdet_bevmae.schema import MASKING_STEPS
+    from bench_common import run_processor_steps, step_names
     cfg, dataset, model, build_optimizer = our_model(args, device)
     processor = dataset.data_processor
-    mask_name = next(name for name in processor.step_names if name in MASKING_STEPS.values())
+    mask_name = next(name for name in step_names(processor) if name in MASKING_STEPS.values())
     encoder = torch.nn.Sequential(model.vfe, model.backbone_3d)
     del model
     optimizer = build_optimizer(encoder, cfg.OPTIMIZATION)
@@ -361,7 +362,7 @@ def child_encoder(args, frames, device):
         for j, (frame_id, points) in enumerate(batch_frames):
             data = {"points": points.copy(), "frame_id": frame_id, RNG_KEY: make_rng_key(0, index, j)}
             data = dataset.point_feature_encoder.forward(data)
-            data = processor.forward(data, stop_before=mask_name)  # voxels only, nothing masked
+            data = run_processor_steps(processor, data, stop_before=mask_name)  # voxels only, nothing masked
             data.pop(RNG_KEY, None)
             voxels.append(len(data["voxels"]))
             samples.append(data)

@@ -25,7 +25,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_common import Meter, add_threads_arg, load_warning, pin_threads, spread, tensor_peak  # noqa: E402
+from bench_common import (Meter, add_threads_arg, load_warning, pin_threads, run_processor_steps, spread,  # noqa: E402
+                          step_names, tensor_peak)
 from scan_frames import frames_dir  # noqa: E402
 from pcdet_bevmae.datasets import build_dataset, collate_batch  # noqa: E402
 from pcdet_bevmae.engine.optimization import build_optimizer  # noqa: E402
@@ -53,17 +54,17 @@ def parse_args():
 def voxelized_frames(dataset, count):
     """Samples processed up to (not including) the masking step, plus a function running that step later."""
     processor = dataset.data_processor
-    mask_name = next(name for name in processor.step_names if name in MASKING_STEPS.values())
+    mask_name = next(name for name in step_names(processor) if name in MASKING_STEPS.values())
 
     def mask_step(data_dict):
-        return processor.forward(data_dict, start=mask_name)
+        return run_processor_steps(processor, data_dict, start=mask_name)
     frames = []
     for index in range(count):
         data = dataset.get_sample(index % len(dataset))
         data[RNG_KEY] = make_rng_key(0, 0, index)
         data = dataset.data_augmentor.forward(data)
         data = dataset.point_feature_encoder.forward(data)
-        data = processor.forward(data, stop_before=mask_name)
+        data = run_processor_steps(processor, data, stop_before=mask_name)
         frames.append(data)
     return frames, mask_step
 

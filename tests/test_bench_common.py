@@ -34,3 +34,32 @@ def test_tensor_peak_sees_backward():
                                                        # 256 KiB gradient of w, with x still alive
 
     assert 64 * 1024 + 256 * 1024 <= tensor_peak(fn) <= 64 * 1024 + 256 * 1024 + 64
+
+
+def test_run_processor_steps_runs_the_named_part_of_the_queue():
+    from types import SimpleNamespace
+    from functools import partial
+
+    from bench_common import run_processor_steps, step_names
+
+    def crop(data_dict=None):
+        return data_dict + ["crop"]
+
+    def voxelize(data_dict=None):
+        return data_dict + ["voxelize"]
+
+    def mask(data_dict=None):
+        return data_dict + ["mask"]
+
+    processor = SimpleNamespace(data_processor_queue=[partial(crop), partial(voxelize), partial(mask)])
+    assert step_names(processor) == ["crop", "voxelize", "mask"]
+    assert run_processor_steps(processor, []) == ["crop", "voxelize", "mask"]
+    assert run_processor_steps(processor, [], start="voxelize") == ["voxelize", "mask"]
+    assert run_processor_steps(processor, [], stop_before="voxelize") == ["crop"]
+    assert run_processor_steps(processor, [], start="voxelize", stop_before="mask") == ["voxelize"]
+    try:
+        run_processor_steps(processor, [], start="shuffle_points")
+    except ValueError as err:
+        assert "shuffle_points" in str(err)
+    else:
+        raise AssertionError("an unknown step name must fail")

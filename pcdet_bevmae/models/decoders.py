@@ -14,9 +14,10 @@
   per window position. A cell attends to the cells of its own window only; cells of the padding that completes
   the last row / column of windows are never attended to. Only the windows holding a masked cell are computed.
 
-Whatever the type, `self.blocks(bev)` maps the whole [B, C, H, W] map to the decoded map (the reference used by
-the tests), and the heads are linear layers applied to the masked cells only (equal to 1x1 convs, but cheaper).
-A head whose loss weight is 0 is not built, so nothing is computed for it and no parameter goes unused.
+For conv3x3 and resblock `self.blocks(bev)` maps the whole [B, C, H, W] map to the decoded map; the transformer
+decodes the windows it is given (`partition`, `forward_windows`). The heads are linear layers applied to the
+masked cells only (equal to 1x1 convs, but cheaper). A head whose loss weight is 0 is not built, so nothing is
+computed for it and no parameter goes unused.
 """
 import spconv.pytorch as spconv
 import torch
@@ -59,10 +60,8 @@ class WindowPositionEmbedding(nn.Module):
 
 
 class WindowTransformerBlock(nn.Module):
-    """Pre-norm transformer block over non-overlapping windows of a BEV map.
-
-    `forward(bev)` decodes the whole map; `partition` / `forward_windows` / the decoder's gather let a caller
-    decode only some windows (each window's output depends on that window's input only).
+    """Pre-norm transformer block over non-overlapping windows of a BEV map: `partition` cuts the map into
+    windows, `forward_windows` decodes some of them (each window's output depends on that window's input only).
     """
 
     def __init__(self, channels, window_size=8, num_heads=8, mlp_ratio=4.0):
@@ -105,15 +104,6 @@ class WindowTransformerBlock(nn.Module):
         attn = F.scaled_dot_product_attention(qkv[0], qkv[1], qkv[2], attn_mask=mask)
         x = x + self.proj(attn.transpose(1, 2).reshape(n, length, c))
         return x + self.mlp(self.norm2(x))
-
-    def forward(self, bev):
-        b, c, h, w = bev.shape
-        ws = self.window_size
-        n_h, n_w = self.grid(h, w)
-        tokens, valid = self.partition(bev)
-        out = self.forward_windows(tokens, valid.repeat(b, 1))
-        out = out.view(b, n_h, n_w, ws, ws, c).permute(0, 5, 1, 3, 2, 4).reshape(b, c, n_h * ws, n_w * ws)
-        return out[:, :, :h, :w]
 
 
 class _SupportConv(spconv.SparseConv2d):

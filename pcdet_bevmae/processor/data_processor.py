@@ -1,8 +1,7 @@
 """OpenPCDet's DataProcessor protocol, for the steps pre-training needs.
 
 Each step is `step(data_dict=None, config=None)`: called with no data it returns a picklable partial, called
-with a sample it mutates and returns it. Steps are looked up by name from `DATA_PROCESSOR[*].NAME`;
-`forward(data, start=NAME, stop_before=NAME)` runs a part of the queue (benchmarks time the parts).
+with a sample it mutates and returns it. Steps are looked up by name from `DATA_PROCESSOR[*].NAME`.
 """
 from functools import partial
 
@@ -55,14 +54,12 @@ class DataProcessor:
         self.mode = "train" if training else "test"
         self.grid_size = self.voxel_size = None
         self.data_processor_queue = []
-        self.step_names = []
         for cur_cfg in processor_configs:
             if not hasattr(self, cur_cfg.NAME):
                 raise ValueError(f"DATA_PROCESSOR step {cur_cfg.NAME!r} is unknown; known: "
                                  "mask_points_and_boxes_outside_range, shuffle_points, "
                                  "transform_points_to_voxels, bev_mae_masking, voxel_mae_masking")
             self.data_processor_queue.append(getattr(self, cur_cfg.NAME)(config=cur_cfg))
-            self.step_names.append(cur_cfg.NAME)
 
     def mask_points_and_boxes_outside_range(self, data_dict=None, config=None):
         if data_dict is None:
@@ -102,18 +99,7 @@ class DataProcessor:
     def voxel_mae_masking(self, data_dict=None, config=None):
         return voxel_mae_masking(self, data_dict=data_dict, config=config)
 
-    def _position(self, name, default):
-        if name is None:
-            return default
-        if name not in self.step_names:
-            raise ValueError(f"DATA_PROCESSOR has no step {name!r}; its steps: {self.step_names}")
-        return self.step_names.index(name)
-
-    def forward(self, data_dict, start=None, stop_before=None):
-        """Run the steps from `start` (a step name, included; default the first) up to `stop_before` (excluded;
-        default: to the end)."""
-        first = self._position(start, 0)
-        end = self._position(stop_before, len(self.data_processor_queue))
-        for cur_processor in self.data_processor_queue[first:end]:
+    def forward(self, data_dict):
+        for cur_processor in self.data_processor_queue:
             data_dict = cur_processor(data_dict=data_dict)
         return data_dict
