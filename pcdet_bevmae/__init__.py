@@ -2,7 +2,7 @@
 from .version import __version__
 from .backends import spconv_wheels as _spconv_wheels
 
-_spconv_wheels.check_single_spconv(cuda_version=_spconv_wheels.torch_cuda_version())
+_spconv_wheels.check_single_spconv()
 
 from .openpcdet import bridge as _openpcdet  # noqa: E402
 

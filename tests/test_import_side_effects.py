@@ -125,10 +125,17 @@ FIRST_FORWARD = textwrap.dedent('''
     import torch
     from easydict import EasyDict
 
-    from pcdet_bevmae.backends import spconv_cpu
+    from spconv.pytorch import conv
+
     from pcdet_bevmae.models import VoxelResBackBone8x
 
-    assert not spconv_cpu.applied(), "applied before any forward"
+
+    def patched():
+        """Whether spconv's conv forward is the patch's wrapper (functools.wraps leaves __wrapped__)."""
+        return hasattr(conv.SparseConvolution._conv_forward, "__wrapped__")
+
+
+    assert not patched(), "applied before any forward"
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     sites = np.unique(np.c_[rng.integers(0, 41, 200), rng.integers(0, 32, 200), rng.integers(0, 32, 200)], axis=0)
@@ -136,7 +143,7 @@ FIRST_FORWARD = textwrap.dedent('''
     encoder = VoxelResBackBone8x(EasyDict(), 5, np.array([32, 32, 40]))
     out = encoder({"voxel_features": torch.randn(len(sites), 5), "voxel_coords": coords, "batch_size": 1})
     out["encoded_spconv_tensor"].features.sum().backward()  # without CUDA, only with the stream patch
-    print(spconv_cpu.applied())
+    print(patched())
 ''')
 
 
@@ -161,3 +168,20 @@ def test_the_comparison_sees_the_spconv_patches():
 
 def test_first_cpu_forward_of_the_encoder_applies_the_patches():
     assert run(FIRST_FORWARD) == "True"
+
+
+LEAVES = textwrap.dedent('''
+    import sys
+
+    sys.modules["pcdet"] = None  # as when OpenPCDet is not installed, whatever this environment has
+    import pcdet_bevmae.config
+    import pcdet_bevmae.defaults
+    import pcdet_bevmae.geometry
+    import pcdet_bevmae.schema
+
+    print(sorted(name for name in ("torch", "spconv", "pcdet") if sys.modules.get(name) is not None))
+''')
+
+
+def test_the_settings_and_geometry_modules_import_without_torch():
+    assert run(LEAVES) == "[]"

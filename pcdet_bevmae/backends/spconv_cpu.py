@@ -136,10 +136,6 @@ def _patch_eval_bias(conv_module):
     base._conv_forward = conv_forward
 
 
-def applied():
-    return _applied
-
-
 def apply_for(tensor):
     """`apply()` when `tensor` is on the CPU; once applied, a flag check only."""
     if not _applied and not tensor.is_cuda:

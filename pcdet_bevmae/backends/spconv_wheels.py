@@ -94,11 +94,17 @@ def wheel_for_torch(cuda_version):
     return "spconv" if extra == "cpu" else f"spconv-{extra}"
 
 
-def check_single_spconv(distributions=None, cuda_version=None):
-    """Raises SpconvWheelError when more than one spconv wheel is installed, with the uninstall that fixes it."""
+_ASK_TORCH = object()
+
+
+def check_single_spconv(distributions=None, cuda_version=_ASK_TORCH):
+    """Raises SpconvWheelError when more than one spconv wheel is installed, with the uninstall that fixes it.
+    `cuda_version` (torch.version.cuda) is asked of torch only then, so the check imports no torch."""
     wheels = installed_spconv_wheels(distributions)
     if len(wheels) < 2:
         return wheels
+    if cuda_version is _ASK_TORCH:
+        cuda_version = torch_cuda_version()
     fits = wheel_for_torch(cuda_version) or "no spconv wheel"
     keep = fits if fits in wheels else wheels[0]
     others = [w for w in wheels if w != keep]

@@ -38,9 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from ..defaults import MASKING_STEPS
-from ..processor.sample_rng import RNG_KEY
 from ..schema import validate_data_config
-from . import sample_identity
 
 _LOG = logging.getLogger(__name__)
 _STATE = {"registered": False, "error": None}
@@ -211,6 +209,8 @@ def _dataset_init(self, dataset_cfg=None, class_names=None, training=True, root_
     _ORIGINALS["__init__"](self, dataset_cfg=dataset_cfg, class_names=class_names, training=training,
                            root_path=root_path, logger=logger)
     if label_free:
+        from . import sample_identity
+
         self._bevmae_label_free = True
         sample_identity.attach(self, dataset_cfg)
 
@@ -247,6 +247,9 @@ def label_free_prepare_data(dataset, data_dict):
 
     if data_dict.get("points", None) is not None:
         data_dict = dataset.point_feature_encoder.forward(data_dict)
+    from ..processor.sample_rng import RNG_KEY
+    from . import sample_identity
+
     key = sample_identity.current_key(dataset)
     if key is not None:  # the masking steps draw from the sample's own stream
         data_dict[RNG_KEY] = key
