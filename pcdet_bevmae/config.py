@@ -13,6 +13,7 @@
 Tools load a config through `schema.load_config` (load, `--set`, validate).
 """
 import ast
+from collections import OrderedDict
 from pathlib import Path
 
 import yaml
@@ -162,10 +163,18 @@ def log_config_to_file(cfg, pre="cfg", logger=None):
         logger.info(f"{pre}.{key}: {val}")
 
 
-def to_plain(obj):
-    """EasyDict / tuples → plain dicts and lists (for YAML dumps and checkpoints)."""
+def to_plain(obj, leaf=None, keep_tuples=False, where="value"):
+    """The one conversion to plain containers: EasyDicts become dicts (an OrderedDict stays one, with the
+    `_metadata` a state_dict carries), tuples lists (kept as tuples when `keep_tuples`). Every other value is
+    `leaf(value, where)` when `leaf` is given, else itself; `where` names the value for the leaf's errors."""
     if isinstance(obj, dict):
-        return {k: to_plain(v) for k, v in obj.items()}
+        out = OrderedDict() if isinstance(obj, OrderedDict) else {}
+        for key, value in obj.items():
+            out[to_plain(key, leaf, keep_tuples, where)] = to_plain(value, leaf, keep_tuples, f"{where}[{key!r}]")
+        if hasattr(obj, "_metadata"):
+            out._metadata = to_plain(obj._metadata, leaf, keep_tuples, f"{where}._metadata")
+        return out
     if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    return obj
+        items = [to_plain(v, leaf, keep_tuples, f"{where}[{i}]") for i, v in enumerate(obj)]
+        return tuple(items) if keep_tuples and isinstance(obj, tuple) else items
+    return obj if leaf is None else leaf(obj, where)

@@ -9,12 +9,12 @@ import logging
 import os
 import re
 import uuid
-from collections import OrderedDict
 from contextlib import contextmanager
 
 import numpy as np
 import torch
 
+from ..config import to_plain
 from ..version import __version__
 from .provenance import provenance
 from .weights import apply_plan, plan_transfer, spconv_weight_keys, unwrap_model
@@ -30,8 +30,7 @@ class CheckpointError(RuntimeError):
         self.filename = filename
 
 
-def _plain(obj, where):
-    """A copy of `obj` made of CPU tensors and plain Python values only."""
+def _state_leaf(obj, where):
     if isinstance(obj, torch.Tensor):
         return obj.detach().cpu()
     if isinstance(obj, np.ndarray):
@@ -40,18 +39,13 @@ def _plain(obj, where):
         return obj.item()
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
-    if isinstance(obj, dict):
-        out = OrderedDict() if isinstance(obj, OrderedDict) else {}
-        for key, value in obj.items():
-            out[_plain(key, where)] = _plain(value, f"{where}[{key!r}]")
-        # state_dict() keeps per-module versions there; load_state_dict reads them.
-        if hasattr(obj, "_metadata"):
-            out._metadata = _plain(obj._metadata, f"{where}._metadata")
-        return out
-    if isinstance(obj, (list, tuple)):
-        items = (_plain(v, f"{where}[{i}]") for i, v in enumerate(obj))
-        return list(items) if isinstance(obj, list) else tuple(items)
     raise TypeError(f"{where}: {type(obj).__name__} cannot be stored in a weights-only checkpoint")
+
+
+def _plain(obj, where):
+    """A copy of `obj` (a state_dict, with its per-module `_metadata` that load_state_dict reads) made of CPU
+    tensors and plain Python values only."""
+    return to_plain(obj, _state_leaf, keep_tuples=True, where=where)
 
 
 def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None, scaler=None):

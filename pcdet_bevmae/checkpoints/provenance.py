@@ -9,30 +9,27 @@ weights_only=True)` reads the file, and nothing needs the config files or the ru
     encoder_class       the class of `backbone_3d` (VoxelResBackBone8x, VoxelBackBone8x)
     package_version     the pcdet_bevmae version that wrote the file
 """
-from pathlib import PurePath
-
 import numpy as np
 
+from ..config import to_plain
 from ..version import __version__
 
 PROVENANCE_KEYS = ("config", "used_feature_list", "encoder_class", "package_version")
 
 
-def plain_config(value):
-    """`value` (an EasyDict config) as plain dicts, lists, strings and numbers; anything else as its str()."""
-    if isinstance(value, dict):
-        return {str(k): plain_config(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [plain_config(v) for v in value]
+def _config_leaf(value, where):
     if isinstance(value, np.ndarray):
-        return plain_config(value.tolist())
+        return to_plain(value.tolist(), _config_leaf, where=where)
     if isinstance(value, np.generic):
         return value.item()
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
-    if isinstance(value, PurePath):
-        return str(value)
-    return str(value)
+    return str(value)  # a Path, or anything else a config may hold
+
+
+def plain_config(value):
+    """`value` (an EasyDict config) as plain dicts, lists, strings and numbers; anything else as its str()."""
+    return to_plain(value, _config_leaf, where="config")
 
 
 def config_features(config):
