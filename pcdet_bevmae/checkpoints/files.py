@@ -48,19 +48,22 @@ def _plain(obj, where):
     return to_plain(obj, _state_leaf, keep_tuples=True, where=where)
 
 
+def checkpoint_dict(model_state, provenance_entries, version=None, **training):
+    """The one checkpoint layout: OpenPCDet's model_state and version, the `training` keys (epoch, it,
+    optimizer_state; an exported encoder has none), and the `provenance.PROVENANCE_KEYS` entries."""
+    return {**training, "model_state": model_state, "version": version or "pcdet_bevmae+" + __version__,
+            **provenance_entries}
+
+
 def checkpoint_state(model, optimizer=None, epoch=None, it=None, cfg=None, scaler=None):
     """OpenPCDet's checkpoint layout (epoch, it, model_state, optimizer_state, version) plus what made it
     (`provenance.PROVENANCE_KEYS`: the resolved `cfg` as a plain dict, its used_feature_list, the encoder class,
     the package version), and `scaler_state`, the GradScaler's state, when the run has one (fp16 AMP)."""
     model = unwrap_model(model)
-    state = {
-        "epoch": None if epoch is None else int(epoch),
-        "it": None if it is None else int(it),
-        "model_state": _plain(model.state_dict(), "model_state"),
-        "optimizer_state": None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"),
-        "version": "pcdet_bevmae+" + __version__,
-    }
-    state.update(provenance(cfg, model))
+    state = checkpoint_dict(
+        _plain(model.state_dict(), "model_state"), provenance(cfg, model),
+        epoch=None if epoch is None else int(epoch), it=None if it is None else int(it),
+        optimizer_state=None if optimizer is None else _plain(optimizer.state_dict(), "optimizer_state"))
     if scaler is not None:
         state["scaler_state"] = _plain(scaler.state_dict(), "scaler_state")
     return state

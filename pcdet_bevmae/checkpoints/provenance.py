@@ -54,12 +54,14 @@ def encoder_class_of(model=None, config=None):
         return None
 
 
+def provenance_entries(config, used_feature_list, encoder_class):
+    """The PROVENANCE_KEYS entries, this package's version included."""
+    return {"config": config, "used_feature_list": used_feature_list, "encoder_class": encoder_class,
+            "package_version": __version__}
+
+
 def provenance(cfg=None, model=None):
     """The entries PROVENANCE_KEYS of a checkpoint written for `model` trained with `cfg` (either may be None)."""
     config = plain_config(cfg) if cfg is not None else None
-    return {
-        "config": config,
-        "used_feature_list": config_features(config) if config is not None else None,
-        "encoder_class": encoder_class_of(model, config),
-        "package_version": __version__,
-    }
+    return provenance_entries(config, config_features(config) if config is not None else None,
+                              encoder_class_of(model, config))

@@ -3,10 +3,10 @@ from collections import OrderedDict
 
 import torch
 
-from ..checkpoints.files import load_checkpoint, save_checkpoint
+from ..checkpoints.files import checkpoint_dict, load_checkpoint, save_checkpoint
+from ..checkpoints.provenance import provenance_entries
 from ..checkpoints.weights import top_module
 from ..models.encoders import FIRST_LAYER_CHANNELS
-from ..version import __version__
 from .encoder import (FIRST_LAYER_KEY, XYZ, TransferError, describe_encoder, format_encoder, group_keys,
                       input_channel_order, kernel_layout)
 from .features import find_pretrain_features
@@ -120,12 +120,11 @@ def export_backbone(ckpt, out_path, keep_features=None, feature_list=None, pretr
         backbone[FIRST_LAYER_KEY] = _select_channels(first, channel_dim, channels, new_channels)
         channels = new_channels
 
-    version = state.get("version") or f"pcdet_bevmae+{__version__}"
-    exported = {"model_state": backbone, "version": version,
-                "used_feature_list": list(channels) if channels is not None else None,
-                # the pre-training config (its feature list is the source's, before --keep_features)
-                "config": state.get("config") if isinstance(state.get("config"), dict) else None,
-                "encoder_class": describe_encoder(backbone)["name"], "package_version": __version__}
+    # The pre-training config (its feature list is the source's, before --keep_features).
+    config = state.get("config") if isinstance(state.get("config"), dict) else None
+    entries = provenance_entries(config, list(channels) if channels is not None else None,
+                                 describe_encoder(backbone)["name"])
+    exported = checkpoint_dict(backbone, entries, version=state.get("version"))
     save_checkpoint(exported, out_path)
     _print_export(out, ckpt, out_path, state, exported, (features, origin, first_before, channels, absent, dropped))
     return exported
