@@ -28,6 +28,14 @@ class ConfigError(ValueError):
     """A config value is wrong; the message names the key, the value and the fix."""
 
 
+def cfgs_folder(cfg_file):
+    """The innermost `cfgs` folder holding `cfg_file` (resolved), or None outside any `cfgs/` tree."""
+    parents = Path(cfg_file).resolve().parent.parts
+    if "cfgs" not in parents:
+        return None
+    return Path(*parents[:len(parents) - parents[::-1].index("cfgs")])
+
+
 def project_root(cfg_file=None):
     """The folder relative paths of a config resolve from (DATA_PATH, OpenPCDet's `_BASE_CONFIG_`): the folder
     holding `cfg_file`'s `cfgs/` tree (OpenPCDet/tools for stock configs, the checkout for ours); for a config
@@ -35,10 +43,8 @@ def project_root(cfg_file=None):
     package's own configs)."""
     if cfg_file is None:
         return CHECKOUT_ROOT
-    parts = Path(cfg_file).resolve().parts
-    if "cfgs" in parts[:-1]:
-        return Path(*parts[:len(parts) - 2 - parts[-2::-1].index("cfgs")])
-    return Path.cwd()
+    folder = cfgs_folder(cfg_file)
+    return folder.parent if folder is not None else Path.cwd()
 
 
 def _resolve_base(base, including_file):

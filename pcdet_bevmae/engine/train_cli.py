@@ -19,7 +19,7 @@ import torch
 
 from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from ..checkpoints.files import find_resume_checkpoint, load_checkpoint, load_model_state
-from ..config import ConfigError, log_config_to_file, project_root
+from ..config import ConfigError, cfgs_folder, log_config_to_file, project_root
 from ..defaults import DATA_DEFAULTS, MASKING_STEPS
 from ..models.amp import keep_input_layer_fp32, training_amp
 from ..models.sync_bn import convert_sync_batchnorm
@@ -69,8 +69,8 @@ def build_parser():
 def cfg_group_and_tag(cfg_file):
     """`cfgs/waymo/x.yaml` → ('waymo', 'x'); the group is the path below the last `cfgs` folder."""
     path = Path(cfg_file)
-    parts = path.resolve().parent.parts
-    group = Path(*parts[len(parts) - parts[::-1].index("cfgs"):]) if "cfgs" in parts else Path(path.parent.name)
+    folder = cfgs_folder(path)
+    group = path.resolve().parent.relative_to(folder) if folder is not None else Path(path.parent.name)
     return group, path.stem
 
 
