@@ -4,11 +4,16 @@ With $OPENPCDET_SRC set (`make test-openpcdet`), OpenPCDet is made importable fi
 imported and registers into it: see openpcdet_site/openpcdet_env.py.
 """
 import copy
+import io
 import logging
 import os
+import runpy
+import shutil
 import signal
 import sys
 import warnings
+from contextlib import redirect_stderr, redirect_stdout
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -149,6 +154,125 @@ class DetectorDataset:
             num_point_features=len(data.POINT_FEATURE_ENCODING.used_feature_list))
         self.depth_downsample_factor = None
         self.training = False
+
+
+def decoded_map(blocks, bev):
+    """The decoder's block on the whole [B, C, H, W] map. The window transformer decodes every window
+    (`partition`, `forward_windows`); its windows are put back in place and the padding is cropped."""
+    if not hasattr(blocks, "forward_windows"):
+        return blocks(bev)
+    b, c, h, w = bev.shape
+    ws = blocks.window_size
+    rows, cols = -(-h // ws), -(-w // ws)
+    tokens, valid = blocks.partition(bev)
+    windows = blocks.forward_windows(tokens, valid.repeat(b, 1)).view(b, rows, cols, ws, ws, c)
+    return windows.permute(0, 5, 1, 3, 2, 4).reshape(b, c, rows * ws, cols * ws)[:, :, :h, :w]
+
+
+# ------------------------------------------------------------------------------ command lines in this process
+
+@dataclass
+class Finished:
+    """How a command line run in this process ended, as subprocess.run would report it."""
+    returncode: int
+    stdout: str
+    stderr: str
+
+    @property
+    def output(self):
+        return self.stdout + self.stderr
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGHUP)
+
+
+def run_in_process(call):
+    """`call()` with stdout and stderr captured, ended as the interpreter ends a process: SystemExit(None) is
+    exit code 0, a message is printed to stderr with code 1. The package's logger and the signal handlers that
+    the command changes are put back."""
+    logger = logging.getLogger("pcdet_bevmae")
+    saved_logger = (list(logger.handlers), logger.level, logger.propagate)
+    saved_signals = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}
+    out, err = io.StringIO(), io.StringIO()
+    try:
+        with redirect_stdout(out), redirect_stderr(err):
+            try:
+                call()
+                code = 0
+            except SystemExit as stop:
+                code = stop.code
+                if code is None:
+                    code = 0
+                elif not isinstance(code, int):
+                    print(code, file=sys.stderr)
+                    code = 1
+    finally:
+        for handler in logger.handlers:
+            if handler not in saved_logger[0]:
+                handler.close()
+        logger.handlers, logger.level, logger.propagate = saved_logger
+        for signum, handler in saved_signals.items():
+            signal.signal(signum, handler)
+    return Finished(code, out.getvalue(), err.getvalue())
+
+
+def run_script(path, argv, cwd=None, run_name="__main__"):
+    """`python path *argv` (or, with a dotted `path`, `python -m path *argv`) in this process, from `cwd`."""
+    saved_argv, saved_path, saved_cwd = list(sys.argv), list(sys.path), os.getcwd()
+
+    def call():
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.argv = [str(path), *map(str, argv)]
+        if str(path).endswith(".py"):
+            runpy.run_path(str(path), run_name=run_name)
+        else:
+            runpy.run_module(str(path), run_name=run_name, alter_sys=True)
+    try:
+        return run_in_process(call)
+    finally:
+        sys.argv, sys.path[:] = saved_argv, saved_path
+        os.chdir(saved_cwd)
+
+
+def train_in_process(argv, cwd=None):
+    """`python tools/train.py *argv` in this process (no DataLoader workers, one rank)."""
+    return run_script(REPO / "tools" / "train.py", argv, cwd=cwd)
+
+
+# ------------------------------------------------------------------------------ generated data, one per session
+# Read-only: a test that changes files copies the folder first (`copy_of`).
+
+@pytest.fixture(scope="session")
+def waymo_root(tmp_path_factory):
+    """Processed Waymo (OpenPCDet's layout): 2 sequences of 4 demo frames, no annotations."""
+    from pcdet_bevmae.demo import write_waymo_processed
+
+    root = tmp_path_factory.mktemp("waymo")
+    write_waymo_processed(root, num_sequences=2, frames_per_sequence=4, seed=3, with_annos=False,
+                          num_beams=16, azimuth_steps=512, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def demo_scans(tmp_path_factory):
+    """demo_scans(num_frames) -> a folder of that many demo .bin scans (seed 5, 16 beams x 512 steps)."""
+    from pcdet_bevmae.demo import write_folder
+
+    folders = {}
+
+    def folder(num_frames):
+        if num_frames not in folders:
+            folders[num_frames] = tmp_path_factory.mktemp(f"scans_{num_frames}")
+            write_folder(folders[num_frames], num_frames=num_frames, seed=5, fmt="bin", num_beams=16,
+                         azimuth_steps=512, progress=False)
+        return folders[num_frames]
+    return folder
+
+
+def copy_of(folder, where):
+    """A copy of `folder` at `where`, for a test that changes its files."""
+    return Path(shutil.copytree(folder, where))
 
 
 # ------------------------------------------------------------------------------------------ the OpenPCDet step

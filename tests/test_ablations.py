@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from easydict import EasyDict
 
-from conftest import REPO, TINY_RANGE, make_tiny_cfg
+from conftest import REPO, TINY_RANGE, decoded_map, make_tiny_cfg
 from pcdet_bevmae.backends import spconv_cpu
 from pcdet_bevmae.config import ConfigError, cfg_from_yaml_file, to_plain
 from pcdet_bevmae.datasets.dataset import collate_batch
@@ -239,7 +239,7 @@ def test_transformer_block_equals_windowed_attention_by_hand():
     dec = decoder("transformer", WINDOW_SIZE=4, NUM_HEADS=2, MLP_RATIO=2.0)
     block = dec.blocks
     bev = bev_map(2)
-    out = block(bev)
+    out = decoded_map(block, bev)
     assert out.shape == bev.shape
     for b in range(2):
         for wy in range(2):
@@ -282,7 +282,7 @@ def test_decoder_heads_read_the_decoded_map_at_the_masked_cells(decoder_type):
     cells = torch.tensor([[0, 0, 0], [0, 5, 8], [1, 3, 4], [1, 2, 7]])
     out = dec(dict(bev_mask_cells=cells, spatial_features=bev))
     with torch.no_grad():
-        decoded = dec.blocks(bev)
+        decoded = decoded_map(dec.blocks, bev)
     feats = torch.stack([decoded[b, :, y, x] for b, y, x in cells.tolist()])
     torch.testing.assert_close(out["bevmae_pred_points"], dec.coord_head(feats).view(-1, 4, 3))
     torch.testing.assert_close(out["bevmae_pred_density"], dec.density_head(feats)[:, 0])
@@ -330,21 +330,6 @@ def test_sparse_conv3x3_equals_the_dense_conv_bn_and_gradients():
         for name in ("running_mean", "running_var", "num_batches_tracked"):
             torch.testing.assert_close(getattr(sparse.blocks[1], name), getattr(dense.blocks[1], name))
     assert int(dense.blocks[1].num_batches_tracked) == 1
-
-
-@pytest.mark.parametrize("decoder_type,sparse,cpu,cuda", [
-    ("conv3x3", "auto", True, False),       # the default: sparse where it measures faster (CPU), dense on CUDA
-    ("conv3x3", True, True, True),
-    ("conv3x3", False, False, False),
-    ("resblock", "auto", False, False),     # only conv3x3 has a sparse form
-    ("transformer", "auto", False, False),
-])
-def test_sparse_auto_picks_the_form_by_device(decoder_type, sparse, cpu, cuda):
-    cfg = make_tiny_cfg()
-    cfg.MODEL.DECODER.update(TYPE=decoder_type, SPARSE=sparse)
-    validate_config(cfg)
-    dec = BEVMAEDecoder(cfg.MODEL.DECODER, input_channels=16)
-    assert dec.reads_encoded_tensor("cpu") is cpu and dec.reads_encoded_tensor("cuda:0") is cuda
 
 
 def test_the_shipped_default_is_auto_and_runs_sparse_on_cpu(one_thread):
@@ -545,8 +530,11 @@ def test_bev_variant_runs_a_training_step(name, one_thread):
     cfg = tiny_ablation(name, ratio=0.6)
     ds = ListDataset(cfg, random_scans(2, k=24, seed=15), training=True)
     model = build_model(cfg, ds).train()
-    ret, tb, _ = model(batch_of(ds, [0, 1]))
+    seen = dict(batch_of(ds, [0, 1]))
+    ret, tb, _ = model(seen)
     assert torch.isfinite(ret["loss"]) and ret["loss"].item() > 0
+    # SPARSE auto: on the CPU the conv3x3 decoder skips the dense BEV map, the others (no sparse form) decode it
+    assert ("spatial_features" in seen) == (cfg.MODEL.DECODER.TYPE != "conv3x3")
     ret["loss"].backward()
     for n, p in model.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), n

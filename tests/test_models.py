@@ -7,7 +7,7 @@ import pytest
 import torch
 from easydict import EasyDict
 
-from conftest import TINY_RANGE
+from conftest import TINY_RANGE, decoded_map, logger_with_lines
 from pcdet_bevmae.datasets.dataset import PretrainDataset, collate_batch
 from pcdet_bevmae.engine.optimization import build_optimizer
 from pcdet_bevmae.engine.trainer import load_data_to_device
@@ -344,7 +344,7 @@ def test_decoder_reads_the_masked_cells_of_the_bev_map(tiny_cfg, one_thread):
     assert cells[:, 1].max() == 5 and cells[:, 2].max() == 8   # the partial last column is used
     with torch.no_grad():
         preds, _ = model(batch)
-        bev = model.bevmae_decoder.blocks(batch["spatial_features"])
+        bev = decoded_map(model.bevmae_decoder.blocks, batch["spatial_features"])
     assert batch["spatial_features"].shape == (2, 256, 6, 9)
     decoder = model.bevmae_decoder
     for row, (b, cy, cx) in enumerate(cells.tolist()):
@@ -406,10 +406,12 @@ def structured_scan(rng):
 
 
 def test_tiny_training_run_loss_falls_and_token_moves(tmp_path, tiny_cfg, one_thread):
-    """A few dozen steps of OpenPCDet's iteration (schedule, forward, backward, clip, step) on the shipped
-    config's structure: FolderDataset scans, shipped augmentations, the model, adam_onecycle + one-cycle."""
+    """A few dozen steps of the training loop (engine.trainer.train_model: schedule, forward, backward, clip,
+    step) on the shipped config's structure: FolderDataset scans, shipped augmentations, the model,
+    adam_onecycle + one-cycle."""
     from pcdet_bevmae.datasets import build_dataloader
     from pcdet_bevmae.engine.optimization import build_scheduler
+    from pcdet_bevmae.engine.trainer import train_model
     from pcdet_bevmae.schema import validate_config
 
     rng = np.random.default_rng(0)
@@ -432,25 +434,14 @@ def test_tiny_training_run_loss_falls_and_token_moves(tmp_path, tiny_cfg, one_th
     scheduler, _ = build_scheduler(optimizer, total_iters_each_epoch=len(loader), total_epochs=epochs,
                                    last_epoch=-1, optim_cfg=cfg.OPTIMIZATION)
     token0 = model.vfe.bevmae_token.weight.detach().clone()
-    model.train()
-    epoch_means, it = [], 0
-    for epoch in range(epochs):
-        sampler.set_epoch(epoch)
-        losses = []
-        for batch in loader:
-            scheduler.step(it)
-            batch = load_data_to_device(batch, "cpu")
-            optimizer.zero_grad(set_to_none=True)
-            ret, tb, _ = model(batch)
-            ret["loss"].backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.OPTIMIZATION.GRAD_NORM_CLIP)
-            optimizer.step()
-            model.update_global_step()
-            assert tb["num_masked_cells"] > 0
-            losses.append(ret["loss"].item())
-            it += 1
-        epoch_means.append(float(np.mean(losses)))
-    assert int(model.global_step) == it == epochs * len(loader) == 32
-    assert all(math.isfinite(m) for m in epoch_means)
+    masked_cells = []
+    model.register_forward_hook(lambda module, args, out: masked_cells.append(out[1]["num_masked_cells"]))
+    logger, _ = logger_with_lines("tiny_training_run")
+    epoch_means, _, stats = train_model(model, optimizer, loader, sampler, scheduler, cfg.OPTIMIZATION, "cpu", 0,
+                                        epochs, 0, 0, None, tmp_path, logger, ckpt_save_interval=epochs,
+                                        show_bar=False, cfg=cfg)
+    assert int(model.global_step) == stats["steps"] == epochs * len(loader) == 32
+    assert len(masked_cells) == 32 and min(masked_cells) > 0
+    assert len(epoch_means) == epochs and all(math.isfinite(m) for m in epoch_means)
     assert epoch_means[-1] < 0.4 * epoch_means[0], epoch_means
     assert not token0.any() and model.vfe.bevmae_token.weight.abs().max() > 1e-3
