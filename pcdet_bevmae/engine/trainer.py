@@ -15,7 +15,7 @@ import numpy as np
 import torch
 import tqdm
 
-from ..backends.dist import barrier, flagged_ranks, gather_objects, is_distributed, sum_over_ranks
+from ..backends.dist import barrier, flagged_ranks, gather_objects, sum_over_ranks, world_size
 from ..checkpoints.files import checkpoint_state, prune_checkpoints, prune_mid_epoch, save_checkpoint
 from ..checkpoints.weights import unwrap_model
 from .midepoch import EpochProgress
@@ -249,8 +249,7 @@ def train_model(model, optimizer, loader, sampler, scheduler, optim_cfg, device,
     `keeper` (preemption.Keeper): checkpoints inside an epoch and stop signals, which raise preemption.Preempted
     once the checkpoint is written; `position` (midepoch.Position): a mid-epoch checkpoint's place, resumed."""
     keeper = keeper if keeper is not None else Keeper(max_keep=max_ckpt_save_num)
-    world_size = torch.distributed.get_world_size() if is_distributed() else 1
-    run = _Run(model, optimizer, scaler, cfg, loader, sampler, device, rank, world_size, logger,
+    run = _Run(model, optimizer, scaler, cfg, loader, sampler, device, rank, world_size(), logger,
                BadSampleMonitor(max_bad_fraction, logger, device), {"steps": 0, "skipped": [], "in_a_row": 0},
                Path(ckpt_dir))
     accumulated_iter, epoch_means, first_loss = start_iter, [], math.nan
