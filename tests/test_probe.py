@@ -57,6 +57,51 @@ def test_small_boxes_get_the_minimum_radius_and_overlaps_keep_the_max():
     assert len(t.centers) == 2 and heat[6, 6] == 0.0
 
 
+def test_a_center_on_the_grids_lower_edge_is_inside_and_on_its_upper_edge_outside():
+    # Cells cover [0, 6.4) in x and y: x = 0 is column 0, x = 6.39 column 7 (6.39 / 0.8 = 7.99), x = 6.4 and
+    # x = -0.01 lie outside, as does y = 6.4.
+    boxes = [[0.0, 0.0, 0, 1, 1, 1, 0], [6.39, 6.39, 0, 1, 1, 1, 0], [6.4, 3.0, 0, 1, 1, 1, 0],
+             [-0.01, 3.0, 0, 1, 1, 1, 0], [3.0, 6.4, 0, 1, 1, 1, 0]]
+    t = build_targets(GRID, boxes, [0] * 5, num_classes=1)
+    assert t.centers.tolist() == [[0, 0, 0], [0, 7, 7]]
+    np.testing.assert_allclose(t.centers_xy, [[0.0, 0.0], [6.39, 6.39]])
+
+
+def test_batch_targets_follow_the_batch_order():
+    # Frame A: a class-0 box at (2.0, 3.0) -> row 3, column 2. Frame B: a class-1 box at (0.4, 0.4) -> row 0,
+    # column 0, offset (0.5, 0.5). Batch [B, A]: B's center is batch 0, A's batch 1, heatmaps in that order.
+    from pcdet_bevmae.probe.head import batch_targets
+
+    a = build_targets(GRID, [[2.0, 3.0, 1.0, 4.0, 2.0, 1.5, 0.0]], [0], num_classes=2)
+    b = build_targets(GRID, [[0.4, 0.4, 1.0, 0.8, 0.8, 1.7, 0.0]], [1], num_classes=2)
+    heat, centers, offsets, boxes = batch_targets([a, b], [1, 0])
+    assert heat.shape == (2, 2, 8, 8) and heat[0, 1, 0, 0] == 1.0 and heat[1, 0, 3, 2] == 1.0
+    assert heat[0, 0].sum() == 0.0 and heat[1, 1].sum() == 0.0
+    assert centers.tolist() == [[0, 1, 0, 0], [1, 0, 3, 2]]
+    np.testing.assert_allclose(offsets.numpy(), [[0.5, 0.5], [0.5, 0.75]], atol=1e-6)
+    np.testing.assert_allclose(boxes[:, :2].numpy(), [[1.0, math.log(0.8)], [1.0, math.log(4.0)]], rtol=1e-6)
+
+
+def test_the_encoder_pass_refuses_masked_batches_and_a_training_module_of_a_frozen_encoder():
+    from pcdet_bevmae.probe.features import ProbeError, encoder_output
+
+    class AddOne(torch.nn.Module):
+        def forward(self, batch):
+            return {**batch, "spatial_features": batch["spatial_features"] + 1}
+
+    modules = [AddOne().eval(), AddOne().eval()]
+    batch = {"spatial_features": torch.zeros(1, 2, 3, 3)}
+    assert torch.equal(encoder_output(modules, batch, frozen=True)["spatial_features"], torch.full((1, 2, 3, 3), 2.0))
+    masked = dict(batch, voxel_masked=torch.ones(1))
+    with pytest.raises(ProbeError, match="masking must be off"):
+        encoder_output(modules, masked)
+    assert encoder_output(modules, masked, masked=True)["spatial_features"].max() == 2.0
+    modules[1].train()
+    assert encoder_output(modules, batch)["spatial_features"].max() == 2.0
+    with pytest.raises(ProbeError, match="AddOne is in training mode"):
+        encoder_output(modules, batch, frozen=True)
+
+
 # ----------------------------------------------------------------------------- AP
 
 def _frame(scores, xy):

@@ -13,7 +13,7 @@ from conftest import REPO
 from easydict import EasyDict
 from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401  (fixture)
 
-from pcdet_bevmae.probe import finetune, study, sweep_tables
+from pcdet_bevmae.probe import finetune, stats, study, sweep_tables
 
 DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
 
@@ -23,26 +23,26 @@ DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
 def test_paired_interval_by_hand():
     # Differences 0.1, 0.2, 0.3: mean 0.2, sd sqrt((0.01 + 0 + 0.01) / 2) = 0.1; t_{0.975, 2} = 4.3027, so the
     # half-width is 4.3027 * 0.1 / sqrt(3) = 0.248417.
-    mean, sd, low, high = finetune.paired_interval([0.5, 0.6, 0.7], [0.4, 0.4, 0.4])
+    mean, sd, low, high = stats.paired_interval([0.5, 0.6, 0.7], [0.4, 0.4, 0.4])
     assert mean == pytest.approx(0.2) and sd == pytest.approx(0.1)
     assert low == pytest.approx(0.2 - 0.248417, abs=1e-5) and high == pytest.approx(0.2 + 0.248417, abs=1e-5)
     # Five seeds, differences 1, 2, 3, 4, 5: mean 3, sd sqrt(10 / 4) = 1.5811; t_{0.975, 4} = 2.7764,
     # half-width 2.7764 * 1.5811 / sqrt(5) = 1.9632.
-    mean, sd, low, high = finetune.paired_interval([2, 3, 4, 5, 6], [1, 1, 1, 1, 1])
+    mean, sd, low, high = stats.paired_interval([2, 3, 4, 5, 6], [1, 1, 1, 1, 1])
     assert (mean, round(sd, 4)) == (3.0, 1.5811)
     assert (round(low, 3), round(high, 3)) == (1.037, 4.963)
     # Pairing matters: the same values unpaired would not give a zero-width interval.
-    mean, sd, low, high = finetune.paired_interval([0.3, 0.5, 0.7], [0.2, 0.4, 0.6])
+    mean, sd, low, high = stats.paired_interval([0.3, 0.5, 0.7], [0.2, 0.4, 0.6])
     assert sd == pytest.approx(0.0, abs=1e-12) and low == pytest.approx(0.1) and high == pytest.approx(0.1)
     with pytest.raises(ValueError):
-        finetune.paired_interval([1, 2], [1, 2, 3])
-    assert math.isnan(finetune.mean_interval([0.4])[2])
+        stats.paired_interval([1, 2], [1, 2, 3])
+    assert math.isnan(stats.mean_interval([0.4])[2])
 
 
 def test_t_quantiles_match_scipy():
-    stats = pytest.importorskip("scipy.stats")
+    scipy_stats = pytest.importorskip("scipy.stats")
     for df in range(1, 41):
-        assert finetune.t975(df) == pytest.approx(stats.t.ppf(0.975, df), rel=1e-3)
+        assert stats.t975(df) == pytest.approx(scipy_stats.t.ppf(0.975, df), rel=1e-3)
 
 
 # ----------------------------------------------------------------------------- batch order
@@ -103,7 +103,7 @@ def _setup(tiny_scenes, **kw):  # noqa: F811
 def test_encoder_receives_gradients_with_its_own_lr(tiny_scenes, one_thread):  # noqa: F811
     setup = _setup(tiny_scenes)
     inner = setup.setups[2]
-    modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+    modules = finetune.build_trainable_encoder(setup.cfg, inner.train.dataset, seed=0)
     net = finetune.FinetuneNet(modules, finetune.ProbeHead(256, 3, hidden=8))
     groups = finetune.param_groups(net, lr=1e-3, encoder_lr=1e-4)
     assert [g["name"] for g in groups] == ["head", "encoder"] and [g["lr"] for g in groups] == [1e-3, 1e-4]
@@ -125,7 +125,7 @@ def test_encoder_receives_gradients_with_its_own_lr(tiny_scenes, one_thread):  #
     after = net.encoder.state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before), "fine-tuning left the encoder as it was"
 
-    modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+    modules = finetune.build_trainable_encoder(setup.cfg, inner.train.dataset, seed=0)
     before = {k: v.clone() for k, v in torch.nn.ModuleList(modules).state_dict().items()
               if "running" not in k and "num_batches" not in k}
     finetune.finetune_once(modules, setup.train_samples[2], inner.train_targets, setup.val_samples,
@@ -309,7 +309,7 @@ def test_scoring_mid_run_leaves_the_run_as_it_was(tiny_scenes, one_thread):  # n
     inner = setup.setups[2]
     results, weights = [], []
     for every in (0, 1):
-        modules = finetune.build_encoder(setup.cfg, inner.train.dataset, seed=0)
+        modules = finetune.build_trainable_encoder(setup.cfg, inner.train.dataset, seed=0)
         results.append(finetune.finetune_once(modules, setup.train_samples[2], inner.train_targets,
                                               setup.val_samples, inner.val_truths, inner.grid, inner.class_names,
                                               0, _ft_opts(steps=3, eval_every=every)))

@@ -9,11 +9,13 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 - `targets`: the Gaussian heatmap / offset targets on the BEV cells (geometry.BevCells)
 - `metrics`: peak decoding and center-distance AP
 - `box_iou`: BEV IoU of rotated boxes (x, y, l, w, heading)
-- `features`: the frozen encoder, probe datasets, labels and the BEV feature cache
+- `features`: the encoder and its pass over a batch (`encoder_output`), probe datasets, labels and the BEV
+  feature cache
 - `head`: the probe head and its loss
 - `run`: the frozen-encoder protocol and its table
 - `cli`: `tools/probe.py`'s command line
-- `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head; paired t-intervals
+- `stats`: means over seeds, their t-intervals and paired differences
+- `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head
 - `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture
 - `report`: `--report`, one table from the JSON files of runs split over processes or run later
 - `diagnose`: `--diagnose`, BatchNorm statistics and feature scale per class of a checkpoint's encoder

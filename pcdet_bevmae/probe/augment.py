@@ -76,9 +76,8 @@ class GridSymmetries:
         return build_targets(grid, self.boxes(targets.boxes, k), targets.centers[:, 0], num_classes, min_radius)
 
     def turned(self, batch, frame_targets, k, grid, num_classes, min_radius):
-        """(batch, its frames' targets, their heatmaps [B, C, H, W]) after symmetry k: one training step's input."""
-        targets = [self.targets(t, k, grid, num_classes, min_radius) for t in frame_targets]
-        return self.batch(batch, k), targets, torch.from_numpy(np.stack([t.heatmap for t in targets]))
+        """(batch, its frames' targets) after symmetry k: one training step's input."""
+        return self.batch(batch, k), [self.targets(t, k, grid, num_classes, min_radius) for t in frame_targets]
 
 
 def xy_of(x, y, k):

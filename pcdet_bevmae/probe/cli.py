@@ -14,7 +14,8 @@ from ..config import project_root
 from ..version import __version__
 from ..checkpoints.files import CheckpointError
 from .features import ProbeError
-from .run import ProbeSetup, format_table, log, mean_and_std, paired_difference, run_encoder, summarize
+from .run import ProbeSetup, format_table, log, paired_difference, run_encoder, summarize
+from .stats import nan_mean
 
 
 # The frozen probe's default frames: its BEV maps stay in memory (a Waymo map, 256 x 188 x 188 float32, is ~36 MB).
@@ -208,9 +209,9 @@ def frozen_main(args, cfg, seeds):
         Path(args.json).write_text(json.dumps(payload, indent=2, default=str) + "\n")
     final = {label: summary for label, summary, _ in rows}
     if "difference" in final:
-        log(f"probe_map_random={mean_and_std(final['random']['probe_map'])[0]:.4f}")
-        log(f"probe_map_difference={mean_and_std(final['difference']['probe_map'])[0]:+.4f}")
-    log(f"probe_map={mean_and_std(rows[0][1]['probe_map'])[0]:.4f}")
+        log(f"probe_map_random={nan_mean(final['random']['probe_map']):.4f}")
+        log(f"probe_map_difference={nan_mean(final['difference']['probe_map']):+.4f}")
+    log(f"probe_map={nan_mean(rows[0][1]['probe_map']):.4f}")
     return {label: results for label, results in runs}
 
 

@@ -16,8 +16,8 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
-from .features import ProbeError, probe_data_config, waymo_split
-from .finetune import Samples, batchnorms, build_encoder, encoder_pass, run_modules
+from .features import ProbeError, encoder_output, probe_data_config, waymo_split
+from .finetune import Samples, batchnorms, build_trainable_encoder, encoder_pass
 
 
 class _MaskedFrames:
@@ -53,7 +53,8 @@ def reestimate(modules, samples, batch_size=2):
     """Each BatchNorm's cumulative-average statistics over `samples` (the modules' own are restored after)."""
     saved = _running(modules)
     modes = [[m.training for m in module.modules()] for module in modules]
-    encoder_pass(modules, samples, lambda batch: run_modules(modules, batch), batch_size, reestimate_bn=True)
+    encoder_pass(modules, samples, lambda batch: encoder_output(modules, batch, masked=True), batch_size,
+                 reestimate_bn=True)
     stats = _running(modules)
     set_stats(modules, saved)
     for module, flags in zip(modules, modes):
@@ -72,7 +73,9 @@ def compare_stats(reference, other, eps=1e-5):
 
 
 def bev_maps(modules, samples, batch_size=2):
-    maps = encoder_pass(modules, samples, lambda batch: run_modules(modules, batch)["spatial_features"], batch_size)
+    def bev(batch):
+        return encoder_output(modules, batch, masked=True)["spatial_features"]
+    maps = encoder_pass(modules, samples, bev, batch_size)
     return torch.cat(maps).double()
 
 
@@ -92,7 +95,7 @@ def diagnose(cfg, setup, ckpt):
     """Both reports as (text, dict) for the checkpoint `ckpt` and the labelled frames of `setup`."""
     unmasked = Samples(setup.train)
     masked = _MaskedFrames(cfg, setup.train)
-    modules = build_encoder(cfg, setup.train.dataset, ckpt=ckpt, seed=0)
+    modules = build_trainable_encoder(cfg, setup.train.dataset, ckpt=ckpt, seed=0)
     names = _bn_names(modules)
     ckpt_stats = _running(modules)
     masked_rows = compare_stats(ckpt_stats, reestimate(modules, masked))
@@ -107,7 +110,7 @@ def diagnose(cfg, setup, ckpt):
     lines.append(f"{'mean over layers':<44s} {ms:>12.3f} {mv:>6.2f} {us:>14.3f} {uv:>6.2f}")
     set_stats(modules, unmasked_stats)
     contrast = {"pretrained": class_contrast(bev_maps(modules, unmasked), setup.train_targets, len(setup.class_names))}
-    random_modules = build_encoder(cfg, setup.train.dataset, ckpt=None, seed=0)
+    random_modules = build_trainable_encoder(cfg, setup.train.dataset, ckpt=None, seed=0)
     set_stats(random_modules, reestimate(random_modules, unmasked))
     contrast["random"] = class_contrast(bev_maps(random_modules, unmasked), setup.train_targets,
                                         len(setup.class_names))

@@ -257,17 +257,24 @@ def freeze(model):
     return model
 
 
-@torch.no_grad()
-def encode_frame(modules, sample, device="cpu"):
-    """BEV map [C, H, W] (float32, CPU) of one prepared sample."""
-    batch = load_data_to_device(collate_batch([sample]), device)
-    if "voxel_masked" in batch:
+def encoder_output(modules, batch, masked=False, frozen=False):
+    """The batch dict after the encoder modules (VFE, backbone_3d, map-to-BEV); its `spatial_features` is the BEV
+    map [B, C, H, W]. A masked batch (`voxel_masked`) is refused unless `masked`, a module in training mode when
+    `frozen`."""
+    if "voxel_masked" in batch and not masked:
         raise ProbeError("the probe's data pipeline produced 'voxel_masked': masking must be off when probing")
     for module in modules:
-        if module.training:
+        if frozen and module.training:
             raise ProbeError(f"{type(module).__name__} is in training mode; freeze() the encoder first")
         batch = module(batch)
-    return batch["spatial_features"][0].float().cpu()
+    return batch
+
+
+@torch.no_grad()
+def encode_frame(modules, sample, device="cpu"):
+    """BEV map [C, H, W] (float32, CPU) of one prepared sample through the frozen encoder."""
+    batch = load_data_to_device(collate_batch([sample]), device)
+    return encoder_output(modules, batch, frozen=True)["spatial_features"][0].float().cpu()
 
 
 def file_digest(path):

@@ -28,50 +28,10 @@ from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
 from ..processor.sample_rng import seed_global_rngs
 from .augment import GridSymmetries
-from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, load_probe_encoder
-from .head import ProbeHead, batch_centers, probe_loss
+from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, encoder_output, load_probe_encoder
+from .head import ProbeHead, batch_targets, probe_loss
 from .metrics import THRESHOLDS, evaluate
 from .run import predict
-
-# Two-sided 95 % quantiles of Student's t, t_{0.975, df}, df = 1..30 (beyond: the normal limit is within 2 %).
-T975 = (12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604,
-        2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860, 2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555,
-        2.0518, 2.0484, 2.0452, 2.0423)
-
-
-def t975(df):
-    if df < 1:
-        return float("nan")
-    if df <= len(T975):
-        return T975[df - 1]
-    try:
-        from scipy.stats import t
-
-        return float(t.ppf(0.975, df))
-    except ImportError:
-        return 1.95996 + 2.37 / df  # within 1e-3 of the t quantile for df > 30
-
-
-def mean_interval(values):
-    """(mean, sd, low, high): the mean over seeds and its 95 % t-interval (nan bounds for a single value)."""
-    v = np.asarray(values, dtype=np.float64)
-    v = v[~np.isnan(v)]
-    if len(v) == 0:
-        return float("nan"), float("nan"), float("nan"), float("nan")
-    mean = float(v.mean())
-    if len(v) < 2:
-        return mean, 0.0, float("nan"), float("nan")
-    sd = float(v.std(ddof=1))
-    half = t975(len(v) - 1) * sd / math.sqrt(len(v))
-    return mean, sd, mean - half, mean + half
-
-
-def paired_interval(a, b):
-    """The paired difference a - b over seeds (same seed, same frames, same order): (mean, sd, low, high)."""
-    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if a.shape != b.shape:
-        raise ValueError(f"paired values need the same seeds: {a.shape} vs {b.shape}")
-    return mean_interval(a - b)
 
 
 # ----------------------------------------------------------------------------- data
@@ -122,18 +82,15 @@ class FinetuneNet(torch.nn.Module):
         self.head = head
 
     def bev(self, batch):
-        if "voxel_masked" in batch:
-            raise ProbeError("the probe's data pipeline produced 'voxel_masked': masking must be off when probing")
-        for module in self.encoder:
-            batch = module(batch)
-        return batch["spatial_features"]
+        return encoder_output(self.encoder, batch)["spatial_features"]
 
     def forward(self, batch):
         return self.head(self.bev(batch))
 
 
-def build_encoder(cfg, dataset, ckpt=None, seed=0, logger=None):
-    """The encoder modules: random init from `seed`, then the checkpoint's encoder weights if given."""
+def build_trainable_encoder(cfg, dataset, ckpt=None, seed=0, logger=None):
+    """The encoder modules with gradients on: random init from `seed`, then the checkpoint's encoder weights if
+    given."""
     model = build_probe_model(cfg, dataset, seed=seed)
     if ckpt is not None:
         load_probe_encoder(model, ckpt, logger=logger)
@@ -146,13 +103,6 @@ def build_encoder(cfg, dataset, ckpt=None, seed=0, logger=None):
 
 def batchnorms(modules):
     return [m for module in modules for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-
-
-def run_modules(modules, batch):
-    """A batch through the encoder modules (masked batches too; FinetuneNet.bev refuses those)."""
-    for module in modules:
-        batch = module(batch)
-    return batch
 
 
 @torch.no_grad()
@@ -218,7 +168,6 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
         grid, train_targets, val_truths = ensure_grid(tuple(feats.shape[-2:]))
     head.set_normalization(feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3)))
     del feats
-    heat = torch.from_numpy(np.stack([t.heatmap for t in train_targets]))
     optimizer = torch.optim.Adam(param_groups(net, opts.lr, opts.encoder_lr))
     base = [g["lr"] for g in optimizer.param_groups]
     order = batch_order(len(train_samples), opts.batch_size, opts.steps, seed)
@@ -231,15 +180,14 @@ def finetune_once(modules, train_samples, train_targets, val_samples, val_truths
         decay = 0.5 * (1 + math.cos(math.pi * step / max(len(order), 1)))
         for g, lr in zip(optimizer.param_groups, base):
             g["lr"] = lr * decay
-        batch, targets, rows, step_heat = train_samples.batch(idx), train_targets, idx, heat[idx]
+        batch, targets, rows = train_samples.batch(idx), train_targets, idx
         if symmetries:  # the batch and its targets turned / mirrored together
-            batch, targets, step_heat = symmetries.turned(batch, [train_targets[i] for i in idx], drawn[step], grid,
-                                                          num_classes, opts.min_radius)
+            batch, targets = symmetries.turned(batch, [train_targets[i] for i in idx], drawn[step], grid,
+                                               num_classes, opts.min_radius)
             rows = list(range(len(idx)))
         with torch.no_grad() if warm else contextlib.nullcontext():
             bev = net.bev(batch)
-        centers, offsets, boxes = batch_centers(targets, rows)
-        loss = probe_loss(net.head(bev), step_heat, centers, offsets, boxes)
+        loss = probe_loss(net.head(bev), *batch_targets(targets, rows))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), opts.grad_clip)

@@ -85,10 +85,12 @@ def probe_loss(head_out, heat, centers, offsets, box_targets):
     return loss
 
 
-def batch_centers(targets, idx):
-    """(centers [K, 4] batch, class, row, column; offsets [K, 2]; box targets [K, 6]) of frames `idx`."""
+def batch_targets(targets, idx):
+    """probe_loss's targets of the frames at positions `idx` of `targets`, in batch order: (heatmaps [B, C, H, W];
+    centers [K, 4] batch, class, row, column; offsets [K, 2]; box targets [K, 6])."""
+    heat = torch.from_numpy(np.stack([targets[i].heatmap for i in idx]))
     centers = [np.column_stack([np.full(len(targets[i].centers), b), targets[i].centers]) for b, i in enumerate(idx)]
     centers = torch.from_numpy(np.concatenate(centers).astype(np.int64)).reshape(-1, 4)
     offsets = torch.from_numpy(np.concatenate([targets[i].offsets for i in idx])).reshape(-1, 2)
     boxes = torch.from_numpy(np.concatenate([targets[i].box_targets for i in idx])).reshape(-1, BOX_CODE_SIZE)
-    return centers, offsets, boxes
+    return heat, centers, offsets, boxes

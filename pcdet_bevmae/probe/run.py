@@ -16,8 +16,9 @@ from ..geometry import BevCells
 from ..processor.sample_rng import seed_global_rngs
 from .features import (build_probe_model, config_digest, encoder_modules, extract_features,
                        file_digest, frame_boxes, freeze, load_probe_encoder, open_frames, probe_data_config)
-from .head import ProbeHead, batch_centers, probe_loss
+from .head import ProbeHead, batch_targets, probe_loss
 from .metrics import THRESHOLDS, decode_peaks, evaluate
+from .stats import mean_interval
 from .targets import build_targets
 
 
@@ -47,7 +48,6 @@ def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_s
     head = ProbeHead(features.shape[1], num_classes, hidden=hidden, predict_offset=predict_offset,
                      predict_box=predict_box)
     head.set_normalization(features.mean(dim=(0, 2, 3)), features.std(dim=(0, 2, 3)))
-    heat = torch.from_numpy(np.stack([t.heatmap for t in targets]))
     optimizer = torch.optim.Adam(head.parameters(), lr=lr)
     order_gen = torch.Generator().manual_seed(seed)
     history = []
@@ -57,8 +57,7 @@ def train_head(features, targets, num_classes, seed, epochs=40, lr=1e-3, batch_s
         losses = []
         for start in range(0, len(order), batch_size):
             idx = order[start:start + batch_size]
-            centers, offsets, boxes = batch_centers(targets, idx.tolist())
-            loss = probe_loss(head(features[idx]), heat[idx], centers, offsets, boxes)
+            loss = probe_loss(head(features[idx]), *batch_targets(targets, idx.tolist()))
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
@@ -171,15 +170,8 @@ def run_encoder(setup, ckpt, seeds):
 
 # ----------------------------------------------------------------------------- report
 
-def mean_and_std(values):
-    values = np.asarray([v for v in values], dtype=np.float64)
-    if np.isnan(values).any():
-        return float("nan"), float("nan")
-    return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else 0.0
-
-
 def _cell(values, signed=False):
-    mean, std = mean_and_std(values)
+    mean, std, _, _ = mean_interval(values)
     if np.isnan(mean):
         return f"{'n/a':>15s}"
     text = f"{mean:+.3f}" if signed else f"{mean:.3f}"

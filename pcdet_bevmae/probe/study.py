@@ -18,8 +18,9 @@ import numpy as np
 
 from ..config import CHECKOUT_ROOT
 from .features import ProbeError, file_sha256, list_digest
-from .finetune import Samples, build_encoder, finetune_once, mean_interval, paired_interval
+from .finetune import Samples, build_trainable_encoder, finetune_once
 from .run import ProbeSetup, log
+from .stats import mean_interval, paired_interval
 from .sweep_tables import fmt_ci, fmt_mean_sd, plot_sweep, sweep_report
 
 # The paper's ablations (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels): (comparison,
@@ -96,7 +97,7 @@ class FinetuneSetup:
     def run(self, n, seed, ckpt=None, encoder_lr=None, steps=None):
         setup, idx = self.frames(n, seed)
         samples = self.train_samples[None if self.draw else n].subset(idx)
-        modules = build_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
+        modules = build_trainable_encoder(self.cfg, setup.train.dataset, ckpt=ckpt, seed=seed)
         opts = copy.copy(self.opts)
         rate = encoder_lr if encoder_lr is not None else self.opts.encoder_lr
         if isinstance(rate, (list, tuple)):

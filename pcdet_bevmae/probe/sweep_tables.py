@@ -11,17 +11,12 @@ from pathlib import Path
 import numpy as np
 
 from .features import ProbeError
-from .finetune import mean_interval, paired_interval
+from .stats import mean_interval, nan_mean, paired_interval
+
 
 def class_map(record, name):
     aps = [v for v in record["ap"][name].values()]
     return float(np.mean(aps)) if not any(v is None or np.isnan(v) for v in aps) else float("nan")
-
-
-def _nanmean(values):
-    values = np.asarray(values, dtype=np.float64)
-    values = values[~np.isnan(values)]
-    return float(values.mean()) if len(values) else float("nan")
 
 
 def fmt_mean_sd(mean, sd):
@@ -100,7 +95,7 @@ def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=N
         rm, rsd, rlo, rhi = mean_interval(b)
         dm, dsd, dlo, dhi = paired_interval(a, b)
         wins = sum(x > y for x, y in zip(a, b))
-        per_class = [_nanmean([class_score(pre[s], c, metric) - class_score(rnd[s], c, metric) for s in point_seeds])
+        per_class = [nan_mean([class_score(pre[s], c, metric) - class_score(rnd[s], c, metric) for s in point_seeds])
                      for c in class_names]
         frames = pre[point_seeds[0]]["train_frames"]
         rows.append(f"{frames:>6d}  {fmt_mean_sd(pm, psd):>15s}  {fmt_mean_sd(rm, rsd):>15s}  {fmt_ci(dm, dlo, dhi):>26s}  "
@@ -110,7 +105,7 @@ def sweep_table(records, points, seeds, class_names, metric="probe_map", rates=N
                         "encoder_lr": [v[0] for v in rates], "steps": [v[1] for v in rates], "class_difference": dict(zip(class_names, per_class)),
                         "seeds": point_seeds})
         if all("loss_last" in a_[s] for a_ in (pre, rnd) for s in point_seeds):
-            summary[-1]["loss_last"] = [_nanmean([a_[s]["loss_last"] for s in point_seeds]) for a_ in (pre, rnd)]
+            summary[-1]["loss_last"] = [nan_mean([a_[s]["loss_last"] for s in point_seeds]) for a_ in (pre, rnd)]
     rows.append(f"{METRICS[metric]}, mean ± sd over seeds {list(seeds)} (those a point has, as its wins count); "
                 "difference = pre-trained - random paired by seed, 95 % t-interval; wins = seeds where pre-trained "
                 f"is higher; d CLASS = mean paired difference of that class's score; encoder lr pre-trained "
@@ -123,8 +118,8 @@ def rate_grid(records, points, metric):
     out = {}
     for init in sorted({r["init"] for r in records}, key=("pretrained", "random").index):
         for rate in sorted({setting_of(r) for r in records if r["init"] == init}, key=_order):
-            per_point = [_nanmean([r[metric] for r in arm(records, init, n, rate).values()]) for n in points]
-            out.setdefault(init, {})[rate] = (_nanmean(per_point), per_point)
+            per_point = [nan_mean([r[metric] for r in arm(records, init, n, rate).values()]) for n in points]
+            out.setdefault(init, {})[rate] = (nan_mean(per_point), per_point)
     return out
 
 

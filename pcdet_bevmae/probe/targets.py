@@ -84,9 +84,9 @@ def build_targets(grid, boxes, labels, num_classes, min_radius=1):
     for box, label in zip(boxes, labels):
         if label < 0 or label >= num_classes:
             continue
-        fx, fy = grid.cell_of(box[0], box[1])
-        if not (0 <= fx < grid.width and 0 <= fy < grid.height):
+        if not grid.inside(box[0], box[1]):
             continue
+        fx, fy = grid.cell_of(box[0], box[1])
         ix, iy = int(math.floor(fx)), int(math.floor(fy))
         radius = gaussian_radius_cells(box[3], box[4], cell, min_radius)
         draw_gaussian(heatmap[label], ix, iy, radius)
