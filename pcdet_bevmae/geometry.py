@@ -14,6 +14,7 @@ stride, and the target coordinates of masked points and their inverse.
 """
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 GRID_STEPS = ("transform_points_to_voxels", "transform_points_to_voxels_placeholder", "calculate_grid_size")
@@ -49,14 +50,27 @@ def grid_of(data_cfg):
     return pcr, voxel_size, voxel_grid_size(pcr, voxel_size)
 
 
+@numba.njit(cache=True, nogil=True)
+def _voxel_indices(xyz, pcr, vsize, grid):
+    """One pass over float32 points: floor((p - min) / v) per axis in float32, and whether it is in the grid."""
+    idx = np.empty((xyz.shape[0], 3), dtype=np.int64)
+    inside = np.empty(xyz.shape[0], dtype=np.bool_)
+    for i in range(xyz.shape[0]):
+        ok = True
+        for axis in range(3):
+            idx[i, axis] = np.int64(np.floor((xyz[i, axis] - pcr[axis]) / vsize[axis]))
+            ok = ok and 0 <= idx[i, axis] < grid[axis]
+        inside[i] = ok
+    return idx, inside
+
+
 def point_voxel_indices(points, voxel_size, point_cloud_range):
     """(ix, iy, iz) int64 [P, 3] of each point's voxel, whether it is inside the grid, and the grid size."""
     pcr = np.asarray(point_cloud_range, dtype=np.float32)
     vsize = np.asarray(voxel_size, dtype=np.float32)
     xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
-    idx = np.floor((xyz - pcr[:3]) / vsize).astype(np.int64)
     grid = voxel_grid_size(pcr, vsize)
-    inside = np.all((idx >= 0) & (idx < grid), axis=1)
+    idx, inside = _voxel_indices(xyz, pcr[:3].copy(), vsize, grid)
     return idx, inside, grid
 
 
@@ -143,6 +157,20 @@ class BevCells:
         """The z of every cell centre: the middle of the range's height (of the cells' dtype)."""
         return (self.point_cloud_range[2] + self.point_cloud_range[5]) / 2
 
+    def flat_cell_of_voxels(self, voxel_y, voxel_x):
+        """int64 flat index cell_y * W + cell_x of the cells holding voxels (y, x); the BEV-grid lookup key."""
+        voxel_y, voxel_x = np.asarray(voxel_y, dtype=np.int64), np.asarray(voxel_x, dtype=np.int64)
+        return (voxel_y // self.stride) * self.width + voxel_x // self.stride
+
+    def cell_yx(self, flat_cells):
+        """(cell_y, cell_x) of flat cell indices (the inverse of `flat_cell_of_voxels`'s key)."""
+        return flat_cells // self.width, flat_cells % self.width
+
+    def point_cells(self, points):
+        """int64 [P] flat cell of each point's voxel (-1 for a point outside the voxel grid)."""
+        idx, inside, _ = point_voxel_indices(points, self.voxel_size, self.point_cloud_range)
+        return np.where(inside, self.flat_cell_of_voxels(idx[:, 1], idx[:, 0]), -1)
+
     def centres(self, cell_y, cell_x, dtype=np.float32):
         """[M, 3] centres (x, y, centre_height) of the cells (cell_y[i], cell_x[i])."""
         pcr, cell = self.point_cloud_range, self.cell_size
@@ -178,6 +206,37 @@ def target_scale(coord_target, normalized_scale, dtype=np.float32):
 def to_target(points_xyz, centres, scale):
     """Target coordinates of points (offsets to their centres, divided by scale)."""
     return (np.asarray(points_xyz) - centres) / scale
+
+
+def voxel_targets(points_xyz, voxel_zyx, voxel_size, point_cloud_range, coord_target):
+    """float64 [N, 3] target coordinates of points in fine voxels (z, y, x): offsets to the voxel centres divided
+    by the COORD_TARGET scale of the voxel size (VoxelMAE's targets)."""
+    centres = voxel_centres(voxel_zyx, voxel_size, point_cloud_range)
+    scale = target_scale(coord_target, voxel_size, np.float64)
+    return to_target(np.asarray(points_xyz).astype(np.float64), centres, scale)
+
+
+@numba.njit(cache=True, nogil=True)
+def _grouped_targets(xyz, rows, centres, scale, hits):
+    targets = np.empty((hits, 3), dtype=xyz.dtype)
+    hit_rows = np.empty(hits, dtype=np.int64)
+    k = 0
+    for i in range(xyz.shape[0]):
+        if rows[i] >= 0:
+            for axis in range(3):
+                targets[k, axis] = (xyz[i, axis] - centres[rows[i], axis]) / scale[axis]
+            hit_rows[k] = rows[i]
+            k += 1
+    return targets, hit_rows
+
+
+def grouped_targets(xyz, rows, centres, scale):
+    """`to_target` of the points whose row is >= 0, each against `centres[row]`, in point order, in one compiled
+    pass: (targets [N, 3] of xyz's dtype, their rows int64 [N]). `xyz` [P, 3] and `centres` [M, 3] float32,
+    `rows` int64 [P] (-1: not a target)."""
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    return _grouped_targets(np.ascontiguousarray(xyz), rows, np.ascontiguousarray(centres, dtype=xyz.dtype),
+                            np.asarray(scale, dtype=xyz.dtype), int((rows >= 0).sum()))
 
 
 def from_target(targets, centres, scale):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from easydict import EasyDict
 
-from pcdet_bevmae.geometry import (BevCells, GeometryError, cells_per_side, from_target, grid_of,
+from pcdet_bevmae.geometry import (BevCells, GeometryError, cells_per_side, from_target, grid_of, grouped_targets,
                                    point_voxel_indices, target_scale, to_target, voxel_centres, voxel_grid_size,
                                    voxel_keys)
 
@@ -115,3 +115,31 @@ def test_voxel_keys_number_each_voxel_once():
     assert voxel_keys([[1, 2, 3], [0, 0, 9]], [10, 20, 5]).tolist() == [(1 * 20 + 2) * 10 + 3, 9]
     every = np.stack(np.meshgrid(range(5), range(20), range(10), indexing="ij"), -1).reshape(-1, 3)
     assert sorted(voxel_keys(every, [10, 20, 5]).tolist()) == list(range(1000))
+
+
+def test_point_cells_follow_the_voxel_then_cell_rule():
+    pcr, vsize, stride = [-4.0, -2.0, -1.0, 4.0, 2.0, 1.0], [0.1, 0.1, 0.5], 8
+    cells = BevCells.of(pcr, vsize, stride)
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform([-5, -3, -1.5], [5, 3, 1.5], (4000, 3)).astype(np.float32)
+    expected = []
+    for x, y, z in xyz:   # float32 as the voxelizer: floor((p - min) / v), then `stride` voxels per cell
+        ix, iy, iz = (int(np.floor((np.float32(p) - np.float32(lo)) / np.float32(v)))
+                      for p, lo, v in zip((x, y, z), pcr[:3], vsize))
+        inside = 0 <= ix < 80 and 0 <= iy < 40 and 0 <= iz < 4
+        expected.append((iy // stride) * 10 + ix // stride if inside else -1)
+    assert cells.shape == (5, 10)
+    assert cells.point_cells(xyz).tolist() == expected
+
+
+def test_grouped_targets_are_the_targets_of_the_rows_points():
+    rng = np.random.default_rng(4)
+    xyz = rng.normal(size=(500, 3)).astype(np.float32)
+    centres = rng.normal(size=(7, 3)).astype(np.float32)
+    rows = rng.integers(-1, 7, 500)
+    scale = np.array([0.8, 0.8, 6.0], dtype=np.float32)
+    targets, hit_rows = grouped_targets(xyz, rows, centres, scale)
+    hit = rows >= 0
+    assert hit_rows.tolist() == rows[hit].tolist()
+    assert targets.dtype == np.float32
+    assert np.array_equal(targets, (xyz[hit] - centres[rows[hit]]) / scale)

@@ -32,9 +32,8 @@ import numpy as np
 from easydict import EasyDict
 
 from ..config import ConfigError, merge_new_config, project_root
-from ..defaults import SOURCE_DEFAULTS
-from ..schema import apply_columns
 from ..processor.sample_rng import STREAM_SOURCES
+from ..schema import apply_columns, resolve
 from .dataset import PretrainDataset
 from .registry import READERS, resolve_data_path
 
@@ -70,9 +69,7 @@ class CombinedDataset(PretrainDataset):
         for i, entry in enumerate(sources_cfg):
             cfg = self._source_cfg(entry, dataset_cfg, i)
             name = _source_name(cfg, i)
-            weight = cfg.get("WEIGHT", SOURCE_DEFAULTS["WEIGHT"])
-            if isinstance(weight, bool) or not isinstance(weight, (int, float)) or weight < 0:
-                raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].WEIGHT = {weight!r}: a non-negative number")
+            weight = resolve("source", cfg, where=f"DATA_CONFIG.SOURCES[{i}]").WEIGHT
             shift = cfg.get("SHIFT_COOR")
             if cfg.DATASET not in READERS:
                 raise ConfigError(f"DATA_CONFIG.SOURCES[{i}].DATASET = {cfg.DATASET!r}: use one of {sorted(READERS)}")

@@ -5,9 +5,9 @@ from pathlib import Path
 import numpy as np
 import torch.utils.data as torch_data
 
-from ..defaults import DATA_DEFAULTS
 from ..processor import DataProcessor
 from ..processor.sample_rng import RNG_KEY, STREAM_REPLACE, SampleContext
+from ..schema import resolve
 from .augmentor import LabelFreeAugmentor
 from .point_feature_encoder import PointFeatureEncoder
 
@@ -20,6 +20,21 @@ class BadSampleError(Exception):
     def __init__(self, path, reason):
         super().__init__(f"{path}: {reason}")
         self.path, self.reason = str(path), reason
+
+
+def prepare_points(data_dict, augmentor, point_feature_encoder, data_processor):
+    """The steps that make a read sample a training sample, in order: drop the points with a non-finite value
+    (their count in `num_nonfinite_points`), augment (`augmentor` None: not), keep the used point features, and
+    run the DataProcessor (crop, shuffle, voxelize, mask). The masking steps draw from the sample's RNG_KEY."""
+    points = data_dict["points"]
+    finite = np.isfinite(points).all(axis=1)
+    data_dict["num_nonfinite_points"] = int(len(points) - finite.sum())
+    if not finite.all():
+        data_dict["points"] = points[finite]
+    if augmentor is not None:
+        data_dict = augmentor.forward(data_dict)
+    data_dict = point_feature_encoder.forward(data_dict)
+    return data_processor.forward(data_dict)
 
 
 class PretrainDataset(torch_data.Dataset):
@@ -40,7 +55,8 @@ class PretrainDataset(torch_data.Dataset):
         self.logger = logger
         self.root_path = Path(root_path if root_path is not None else dataset_cfg.DATA_PATH)
         self.mode = "train" if training else "test"
-        self.seed = int(dataset_cfg.get("SEED", DATA_DEFAULTS["SEED"]))
+        self.data_settings = resolve("dataset", dataset_cfg)  # SEED, MAX_BAD_SAMPLE_FRACTION, DROP_REPEATED_SWEEPS
+        self.seed = self.data_settings.SEED
         self.point_cloud_range = np.array(dataset_cfg.POINT_CLOUD_RANGE, dtype=np.float32)
         self.point_feature_encoder = PointFeatureEncoder(dataset_cfg.POINT_FEATURE_ENCODING)
         self.data_augmentor = LabelFreeAugmentor(dataset_cfg.get("DATA_AUGMENTOR")) if training else None
@@ -62,29 +78,27 @@ class PretrainDataset(torch_data.Dataset):
         bad = []
         for attempt in range(MAX_REPLACEMENTS + 1):
             try:
-                context = self.sample_context(index, epoch)
-                data_dict = self.get_sample(index, context)
-                data_dict[RNG_KEY] = context.key
-                data_dict = self.prepare_data(data_dict)
+                data_dict = self.read_prepared(index, epoch)
                 break
             except BadSampleError as err:
                 bad.append(str(err))
-                index = int(context.rng(STREAM_REPLACE, attempt).integers(len(self)))
+                index = int(self.sample_context(index, epoch).rng(STREAM_REPLACE, attempt).integers(len(self)))
         else:
             raise RuntimeError(f"{len(bad)} bad samples in a row, the last: {bad[-1]}; check the dataset")
         data_dict["bad_samples"] = bad
         return data_dict
 
+    def read_prepared(self, index, epoch=0):
+        """Sample `index` of `epoch` read and prepared, its random streams seeded by its SampleContext; raises
+        BadSampleError for a scan that cannot be used."""
+        context = self.sample_context(index, epoch)
+        data_dict = self.get_sample(index, context)
+        data_dict[RNG_KEY] = context.key
+        return self.prepare_data(data_dict)
+
     def prepare_data(self, data_dict):
-        points = data_dict["points"]
-        finite = np.isfinite(points).all(axis=1)
-        data_dict["num_nonfinite_points"] = int(len(points) - finite.sum())
-        if not finite.all():
-            data_dict["points"] = points[finite]
-        if self.training and self.data_augmentor is not None:
-            data_dict = self.data_augmentor.forward(data_dict)
-        data_dict = self.point_feature_encoder.forward(data_dict)
-        data_dict = self.data_processor.forward(data_dict)
+        augmentor = self.data_augmentor if self.training else None
+        data_dict = prepare_points(data_dict, augmentor, self.point_feature_encoder, self.data_processor)
         if "voxel_coords" in data_dict and len(data_dict["voxel_coords"]) == 0:
             raise BadSampleError(data_dict.get("frame_id", "?"), "no points inside POINT_CLOUD_RANGE")
         data_dict.pop(RNG_KEY, None)

@@ -8,7 +8,7 @@ import os
 from pathlib import Path
 
 from ..config import ConfigError
-from ..schema import FOLDER_DEFAULTS, apply_columns
+from ..schema import apply_columns, resolve
 from .dataset import PretrainDataset
 from .io import load_scan
 
@@ -45,7 +45,7 @@ class FolderDataset(PretrainDataset):
         problem = data_path_problem(self.root_path, dataset_cfg.get("DATA_PATH"))
         if problem:
             raise FileNotFoundError(problem)
-        self.suffixes = list(dataset_cfg.get("SUFFIXES", FOLDER_DEFAULTS["SUFFIXES"]))
+        self.suffixes = list(resolve("folder", dataset_cfg).SUFFIXES)
         self.all_files = list_scans(self.root_path, self.suffixes)
         if not self.all_files:
             raise FileNotFoundError(f"DATA_CONFIG.DATA_PATH {self.root_path} holds no {' or '.join(self.suffixes)} "

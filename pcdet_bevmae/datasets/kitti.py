@@ -27,7 +27,7 @@ import pickle
 import numpy as np
 
 from ..config import ConfigError
-from ..defaults import KITTI_DEFAULTS
+from ..schema import resolve
 from .dataset import BadSampleError, PretrainDataset
 from .io import load_scan, source_columns
 from .kitti_calib import (KittiFileError, calib_from_info, fov_mask, label_annos, normalise_info_annos, png_shape,
@@ -72,11 +72,9 @@ class KittiDataset(PretrainDataset):
             raise FileNotFoundError(f"DATA_CONFIG.DATA_PATH {self.root_path} is not a folder; give OpenPCDet's "
                                     "data/kitti (ImageSets/, training/, testing/) or a folder holding velodyne/")
         self.columns = source_columns(dataset_cfg, KITTI_COLUMNS, "KITTI")
-        option = {key: dataset_cfg.get(key, default) for key, default in KITTI_DEFAULTS.items()}
-        self.fov_only, self.read_labels = bool(option["FOV_POINTS_ONLY"]), bool(option["READ_LABELS"])
-        self.default_image_shape = tuple(int(v) for v in option["IMAGE_SHAPE"])
-        if len(self.default_image_shape) != 2:
-            raise ConfigError(f"DATA_CONFIG.IMAGE_SHAPE = {option['IMAGE_SHAPE']}: [height, width], e.g. [375, 1242]")
+        option = resolve("kitti", dataset_cfg)
+        self.fov_only, self.read_labels = bool(option.FOV_POINTS_ONLY), bool(option.READ_LABELS)
+        self.default_image_shape = tuple(int(v) for v in option.IMAGE_SHAPE)
         self.splits = split_names(dataset_cfg.DATA_SPLIT[self.mode], f"DATA_CONFIG.DATA_SPLIT.{self.mode}")
         self.default_shape_frames = 0
         infos, source = self._list_frames()

@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
-from ..defaults import DATA_DEFAULTS, NUSCENES_DEFAULTS
 from ..processor.sample_rng import STREAM_SWEEPS
+from ..schema import resolve
 from .dataset import PretrainDataset
 from .io import load_scan, source_columns
 
@@ -55,7 +55,7 @@ def choose_sweeps(num_sweeps, max_sweeps, rng):
 class NuScenesDataset(PretrainDataset):
     def __init__(self, dataset_cfg, class_names, training=True, root_path=None, logger=None):
         super().__init__(dataset_cfg, class_names, training, root_path, logger)
-        self.version = dataset_cfg.get("VERSION", NUSCENES_DEFAULTS["VERSION"])
+        self.version = resolve("nuscenes", dataset_cfg).VERSION
         self.data_root = self.root_path / self.version
         self.max_sweeps = int(dataset_cfg.get("MAX_SWEEPS", 1))
         if self.max_sweeps < 1:
@@ -76,7 +76,7 @@ class NuScenesDataset(PretrainDataset):
                              f"nuscenes_infos_{self.max_sweeps}sweeps_all.pkl")
         # OpenPCDet merges what the infos list, repeats included: the first frame of a scene lists itself 9 times
         # (so its points are there 10 times), the next ones repeat their earliest sweep. True merges each file once.
-        self.drop_repeated_sweeps = bool(dataset_cfg.get("DROP_REPEATED_SWEEPS", DATA_DEFAULTS["DROP_REPEATED_SWEEPS"]))
+        self.drop_repeated_sweeps = self.data_settings.DROP_REPEATED_SWEEPS
         self.missing_sweeps = 0
         available = min(len(info.get("sweeps", [])) for info in self.infos) + 1
         if logger is not None:

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ConfigError
-from ..processor.sample_rng import RNG_KEY
 from .dataset import BadSampleError
 
 FLOAT_BYTES = 4
@@ -212,10 +211,7 @@ def check_data(data_cfg, root_dir=None, training=True, class_names=()):
     reasons = []
     for index in range(min(PROBE_SAMPLES, len(dataset))):
         try:
-            context = dataset.sample_context(index)
-            sample = dataset.get_sample(index, context)
-            sample[RNG_KEY] = context.key
-            dataset.prepare_data(sample)
+            dataset.read_prepared(index)
             return dataset
         except BadSampleError as err:
             reasons.append(str(err))

@@ -4,8 +4,8 @@ import torch.nn as nn
 
 from ..backends import spconv_cpu
 from ..backends.dist import all_reduce_sum_, world_size
-from ..defaults import LOSS_DEFAULTS
-from .losses import density_loss, masked_chamfer
+from ..schema import resolve
+from .losses import density_loss, masked_chamfer, parameters_zero
 
 
 class BEVMAE(nn.Module):
@@ -27,7 +27,7 @@ class BEVMAE(nn.Module):
         self.dataset = dataset
         self.class_names = getattr(dataset, "class_names", None)
         self.register_buffer("global_step", torch.LongTensor(1).zero_())
-        loss_cfg = {**LOSS_DEFAULTS, **model_cfg.get("LOSS", {})}
+        loss_cfg = resolve("loss", model_cfg.get("LOSS", {}))
         self.w_coord, self.w_density = float(loss_cfg["W_COORD"]), float(loss_cfg["W_DENSITY"])
         self.module_list = self.build_networks()
 
@@ -114,7 +114,7 @@ class BEVMAE(nn.Module):
                    "num_target_points": float(batch_dict["bev_mask_points"].shape[0])}
         if num_cells == 0:
             # Zero loss that still reaches every parameter, so gradients (and DDP) stay defined.
-            zero = batch_dict["bevmae_zero"] + sum(p.sum() for p in self.parameters()) * 0.0
+            zero = batch_dict["bevmae_zero"] + parameters_zero(self)
             tb_dict.update(loss_coord=0.0, loss_density=0.0)
             return zero, tb_dict, {}
         loss = batch_dict["bevmae_zero"]

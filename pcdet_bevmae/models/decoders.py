@@ -25,7 +25,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..backends import spconv_cpu
-from ..defaults import DECODER_DEFAULTS, DECODER_TYPES, TRANSFORMER_DEFAULTS
+from ..schema import resolve
+from .losses import parameters_zero
 from .support_batchnorm import SupportBatchNorm
 from .sync_bn import synchronizes
 
@@ -66,8 +67,6 @@ class WindowTransformerBlock(nn.Module):
 
     def __init__(self, channels, window_size=8, num_heads=8, mlp_ratio=4.0):
         super().__init__()
-        if channels % num_heads:
-            raise ValueError(f"NUM_HEADS {num_heads} must divide the {channels} BEV channels")
         self.channels, self.window_size, self.num_heads = channels, window_size, num_heads
         self.pos_embed = WindowPositionEmbedding(window_size * window_size, channels)
         self.norm1 = nn.LayerNorm(channels)
@@ -205,7 +204,7 @@ class BEVMAEDecoder(nn.Module):
     def __init__(self, model_cfg, input_channels, predict_coords=True, predict_density=True, **kwargs):
         super().__init__()
         self.model_cfg = model_cfg
-        settings = {**DECODER_DEFAULTS, **TRANSFORMER_DEFAULTS, **model_cfg}
+        settings = resolve("decoder", model_cfg, num_bev_features=input_channels)
         self.num_pred_points, self.decoder_type = int(settings["NUM_PRED_POINTS"]), settings["TYPE"]
         self.sparse = settings["SPARSE"]
         if self.decoder_type == "conv3x3":
@@ -217,12 +216,10 @@ class BEVMAEDecoder(nn.Module):
             self.support_conv = _SupportConv(input_channels)   # no parameters: runs self.blocks[0]'s weight
         elif self.decoder_type == "resblock":
             self.blocks = ResBlock(input_channels)
-        elif self.decoder_type == "transformer":
+        else:  # transformer (the schema checks the name)
             self.blocks = WindowTransformerBlock(input_channels, window_size=int(settings["WINDOW_SIZE"]),
                                                  num_heads=int(settings["NUM_HEADS"]),
                                                  mlp_ratio=float(settings["MLP_RATIO"]))
-        else:
-            raise ValueError(f"BEVMAEDecoder: TYPE {self.decoder_type!r} is none of {DECODER_TYPES}")
         if not (predict_coords or predict_density):
             raise ValueError("BEVMAEDecoder: at least one of the coordinate and density heads is needed")
         self.coord_head = nn.Linear(input_channels, 3 * self.num_pred_points) if predict_coords else None
@@ -268,9 +265,7 @@ class BEVMAEDecoder(nn.Module):
             batch_dict["bevmae_pred_points"] = self.coord_head(feats).view(-1, self.num_pred_points, 3)
         if self.density_head is not None:
             batch_dict["bevmae_pred_density"] = self.density_head(feats).squeeze(1)
-        # Keeps every decoder parameter in the graph when a batch has no masked cell (from the parameters, not
-        # the decoded map: no pass over the map, and no fp16 sum of it that could overflow to inf, inf * 0 = NaN).
-        batch_dict["bevmae_zero"] = sum(p.sum() for p in self.parameters()) * 0.0
+        batch_dict["bevmae_zero"] = parameters_zero(self)   # for a batch without masked cells
         return batch_dict
 
 

@@ -93,3 +93,10 @@ def masked_chamfer(pred, gt, gt_cell):
 @float32_outside_autocast
 def density_loss(pred, target):
     return F.smooth_l1_loss(pred, target, beta=1.0, reduction="mean")
+
+
+def parameters_zero(module):
+    """A zero that keeps every parameter of `module` in the graph (gradients stay defined, and DDP sees every
+    parameter used) when a batch has nothing to score. Computed from the parameters, not from the activations:
+    no pass over a feature map, and no fp16 sum of one that could overflow to inf (inf * 0 is NaN)."""
+    return sum(p.sum() for p in module.parameters()) * 0.0

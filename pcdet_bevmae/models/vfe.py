@@ -2,7 +2,7 @@
 import torch
 import torch.nn as nn
 
-from ..defaults import VFE_DEFAULTS
+from ..schema import resolve
 
 
 class MeanVFE(nn.Module):
@@ -41,7 +41,7 @@ class PointTokenVFE(MeanVFE):
 
     def __init__(self, model_cfg, num_point_features, **kwargs):
         super().__init__(model_cfg, num_point_features, **kwargs)
-        self.use_token = bool(model_cfg.get("POINT_TOKEN", VFE_DEFAULTS["POINT_TOKEN"]))
+        self.use_token = resolve("vfe", model_cfg).POINT_TOKEN
         if self.use_token:
             self.bevmae_token = PointToken(num_point_features)
 

@@ -36,10 +36,10 @@ import torch
 import torch.nn as nn
 
 from ..backends import spconv_cpu
-from ..defaults import VOXEL_DECODER_DEFAULTS
+from ..schema import resolve
 from .bevmae import BEVMAE
 from .encoders import BN_EPS, BN_MOMENTUM
-from .losses import masked_chamfer
+from .losses import masked_chamfer, parameters_zero
 
 
 def _bn(channels):
@@ -90,7 +90,7 @@ class VoxelMAEDecoder(nn.Module):
     def __init__(self, model_cfg, backbone_channels, num_encoded_features, **kwargs):
         super().__init__()
         self.model_cfg = model_cfg
-        self.num_pred_points = int(model_cfg.get("NUM_PRED_POINTS", VOXEL_DECODER_DEFAULTS["NUM_PRED_POINTS"]))
+        self.num_pred_points = int(resolve("voxel_decoder", model_cfg).NUM_PRED_POINTS)
         c1, c2, c3, c4 = (backbone_channels[k] for k in ("x_conv1", "x_conv2", "x_conv3", "x_conv4"))
         self.up_out = _UpBlock(num_encoded_features, c4, (3, 1, 1), "spconv_down2", "voxelmae_subm4")
         self.up4 = _UpBlock(c4, c3, 3, "spconv4", "voxelmae_subm3")
@@ -154,9 +154,7 @@ class VoxelMAEDecoder(nn.Module):
             batch_dict["voxelmae_pred_points"] = self.coord_head(out).view(-1, self.num_pred_points, 3)
         else:
             batch_dict["voxelmae_pred_points"] = d1.features.new_zeros((0, self.num_pred_points, 3))
-        # Keeps every decoder parameter in the graph, from the parameters as BEVMAEDecoder does (no pass over the
-        # decoded features, no fp16 sum that could overflow to inf, and inf * 0 is NaN).
-        batch_dict["voxelmae_zero"] = sum(p.sum() for p in self.parameters()) * 0.0
+        batch_dict["voxelmae_zero"] = parameters_zero(self)   # for a batch without masked voxels
         return batch_dict
 
 
@@ -192,7 +190,7 @@ class VoxelMAE(BEVMAE):
         tb_dict = {"num_masked_voxels": float(num_voxels),
                    "num_target_points": float(batch_dict["voxel_mask_points"].shape[0])}
         if num_voxels == 0:
-            zero = batch_dict["voxelmae_zero"] + sum(p.sum() for p in self.parameters()) * 0.0
+            zero = batch_dict["voxelmae_zero"] + parameters_zero(self)
             tb_dict.update(loss_coord=0.0)
             return zero, tb_dict, {}
         loss_coord = masked_chamfer(pred, batch_dict["voxel_mask_points"], batch_dict["voxel_mask_point_voxel"])

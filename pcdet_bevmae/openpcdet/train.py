@@ -23,7 +23,8 @@ from pathlib import Path
 
 from ..backends import spconv_cpu
 from ..config import ConfigError
-from ..defaults import DETECTOR_DEFAULTS, MASKING_STEPS
+from ..defaults import MASKING_STEPS
+from ..schema import resolve
 from ..version import add_version_flag
 
 # Our flags that take a value, and those OpenPCDet's train.py lacks.
@@ -107,10 +108,10 @@ def _resolve_file(value, what, tools_dir):
 
 
 def pretrained_strict(model_cfg):
-    strict = model_cfg.get("PRETRAINED_STRICT", DETECTOR_DEFAULTS["PRETRAINED_STRICT"])
-    if not isinstance(strict, bool):
-        raise HandOffError(f"MODEL.PRETRAINED_STRICT = {strict!r}: True or False")
-    return strict
+    try:
+        return resolve("detector", model_cfg).PRETRAINED_STRICT
+    except ConfigError as err:
+        raise HandOffError(str(err)) from None
 
 
 def openpcdet_batch_size(total, launcher, world_size, gpus_per_node):

@@ -17,11 +17,11 @@ All work is O(points + voxels) with one lookup table of BEV-grid size; nothing f
 from fractions import Fraction
 from functools import partial
 
-import numba
 import numpy as np
 
 from ..defaults import MASKING_DEFAULTS
-from ..geometry import BevCells
+from ..geometry import BevCells, grouped_targets
+from ..schema import resolve
 from .sample_rng import STREAM_MASK, sample_rng
 
 MASK_OUTPUT_KEYS = ("voxel_masked", "bev_mask_cells", "bev_mask_points", "bev_mask_point_cell", "bev_mask_density")
@@ -36,63 +36,30 @@ def num_cells_to_mask(num_nonempty, ratio):
     return int(min(max(n, 1), num_nonempty - 1))
 
 
-@numba.njit(cache=True, nogil=True)
-def _masked_point_targets(points, pcr, vsize, grid, stride, cells_w, cell_row, centre_x, centre_y, centre_z, scale):
-    """One pass over the points: each point's voxel and cell (geometry.py's rules, inlined for speed), and if
-    that cell is masked, the point's row and offset to the cell centre divided by `scale`."""
-    n = points.shape[0]
-    rows = np.full(n, -1, dtype=np.int64)
-    hits = 0
-    for i in range(n):
-        ix = np.int64(np.floor((points[i, 0] - pcr[0]) / vsize[0]))
-        iy = np.int64(np.floor((points[i, 1] - pcr[1]) / vsize[1]))
-        iz = np.int64(np.floor((points[i, 2] - pcr[2]) / vsize[2]))
-        if 0 <= ix < grid[0] and 0 <= iy < grid[1] and 0 <= iz < grid[2]:
-            rows[i] = cell_row[(iy // stride) * cells_w + ix // stride]
-            if rows[i] >= 0:
-                hits += 1
-    offsets = np.empty((hits, 3), dtype=np.float32)
-    out_rows = np.empty(hits, dtype=np.int64)
-    k = 0
-    for i in range(n):
-        row = rows[i]
-        if row >= 0:
-            offsets[k, 0] = (points[i, 0] - centre_x[row]) / scale[0]
-            offsets[k, 1] = (points[i, 1] - centre_y[row]) / scale[1]
-            offsets[k, 2] = (points[i, 2] - centre_z) / scale[2]
-            out_rows[k] = row
-            k += 1
-    return offsets, out_rows
-
-
 def draw_bev_mask(voxel_coords, voxel_num_points, points, rng, ratio, stride, voxel_size, point_cloud_range,
                   coord_target=MASKING_DEFAULTS["COORD_TARGET"], density_target=MASKING_DEFAULTS["DENSITY_TARGET"]):
     """The mask and targets of one sample. `voxel_coords` are (z, y, x) indices; `points` [P, >=3]."""
     cells = BevCells.of(point_cloud_range, voxel_size, stride)
-    cells_h, cells_w = cells.shape
-    pcr = cells.point_cloud_range
     voxel_coords = np.asarray(voxel_coords).astype(np.int64, copy=False)
-    voxel_cell = (voxel_coords[:, 1] // stride) * cells_w + voxel_coords[:, 2] // stride
+    voxel_cell = cells.flat_cell_of_voxels(voxel_coords[:, 1], voxel_coords[:, 2])
+    num_cells = cells.height * cells.width
 
-    nonempty = np.zeros(cells_w * cells_h, dtype=bool)
+    nonempty = np.zeros(num_cells, dtype=bool)
     nonempty[voxel_cell] = True
     nonempty_cells = np.flatnonzero(nonempty)
     n_mask = num_cells_to_mask(len(nonempty_cells), ratio)
     masked_cells = np.sort(nonempty_cells[rng.permutation(len(nonempty_cells))[:n_mask]])
 
-    cell_row = np.full(cells_w * cells_h, -1, dtype=np.int64)
+    cell_row = np.full(num_cells, -1, dtype=np.int64)
     cell_row[masked_cells] = np.arange(n_mask)
     voxel_row = cell_row[voxel_cell]
     voxel_masked = voxel_row >= 0
 
-    cell_y = masked_cells // cells_w
-    cell_x = masked_cells % cells_w
-    centres = cells.centres(cell_y, cell_x)
-    scale = cells.target_scale(coord_target)
-    offsets, gt_row = _masked_point_targets(
-        np.ascontiguousarray(points[:, :3], dtype=np.float32), pcr, cells.voxel_size, cells.grid_size, stride,
-        cells_w, cell_row, np.ascontiguousarray(centres[:, 0]), np.ascontiguousarray(centres[:, 1]),
-        np.float32(cells.centre_height), scale)
+    cell_y, cell_x = cells.cell_yx(masked_cells)
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+    point_cell = cells.point_cells(xyz)
+    point_row = np.where(point_cell >= 0, cell_row[point_cell], -1)
+    offsets, gt_row = grouped_targets(xyz, point_row, cells.centres(cell_y, cell_x), cells.target_scale(coord_target))
 
     num_points = np.bincount(gt_row, minlength=n_mask).astype(np.float32)
     if density_target == "occupied_volume":
@@ -124,7 +91,7 @@ def require_voxels(data_dict, step_name):
 def bev_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it never changes grid geometry."""
     if data_dict is None:
-        return partial(bev_mae_masking, processor, config={**MASKING_DEFAULTS, **config})
+        return partial(bev_mae_masking, processor, config=resolve("bev_mae_masking", config))
 
     require_voxels(data_dict, "bev_mae_masking")
     data_dict.update(draw_bev_mask(

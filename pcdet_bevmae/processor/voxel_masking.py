@@ -20,7 +20,8 @@ from functools import partial
 import numpy as np
 
 from ..defaults import VOXEL_MASKING_DEFAULTS
-from ..geometry import point_voxel_indices, target_scale, voxel_centres, voxel_keys
+from ..geometry import point_voxel_indices, voxel_keys, voxel_targets
+from ..schema import resolve
 from .bev_masking import num_cells_to_mask, require_voxels
 from .sample_rng import STREAM_MASK, sample_rng
 
@@ -51,8 +52,7 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
         hit &= sorted_keys[slot_c] == point_keys
     point_row = order[slot_c[hit]] if n_mask > 0 else np.zeros(0, dtype=np.int64)
 
-    centres = voxel_centres(idx[hit][:, ::-1], voxel_size, point_cloud_range)
-    offsets = (points[hit, :3].astype(np.float64) - centres) / target_scale(coord_target, voxel_size, np.float64)
+    offsets = voxel_targets(points[hit, :3], idx[hit][:, ::-1], voxel_size, point_cloud_range, coord_target)
     return {
         "keep": keep,
         "voxel_mask_coords": masked.astype(np.int32).reshape(-1, 3),
@@ -64,7 +64,7 @@ def draw_voxel_mask(voxel_coords, points, rng, ratio, voxel_size, point_cloud_ra
 def voxel_mae_masking(processor, data_dict=None, config=None):
     """DataProcessor step. Place it after `transform_points_to_voxels`; it removes the masked voxels."""
     if data_dict is None:
-        return partial(voxel_mae_masking, processor, config={**VOXEL_MASKING_DEFAULTS, **config})
+        return partial(voxel_mae_masking, processor, config=resolve("voxel_mae_masking", config))
 
     require_voxels(data_dict, "voxel_mae_masking")
     out = draw_voxel_mask(

@@ -1,11 +1,27 @@
 """Detector configs as OpenPCDet reads them, and the names of a checkpoint's input features."""
-import os
 from pathlib import Path
 
-from ..config import ConfigError, cfg_from_yaml_file, project_root
+from easydict import EasyDict
+
+from ..config import ConfigError, _load_yaml, cfg_from_yaml_file, merge_new_config, project_root
 from ..checkpoints.provenance import config_features
 from ..schema import apply_columns
+from ..schema import parse_names as parse_feature_list  # noqa: F401 (the tools' --feature_list parser)
 from .encoder import TransferError, describe_encoder
+
+
+def _bases_under(node, cfg_file, base):
+    """`node` (a config mapping as written, changed in place) with each relative `_BASE_CONFIG_` that neither the
+    config's folder nor a folder above it holds made absolute under `base`, where OpenPCDet run from `base` finds
+    it."""
+    for key, value in node.items():
+        if key == "_BASE_CONFIG_" and not Path(value).is_absolute():
+            folders = [cfg_file.parent, *cfg_file.parent.parents]
+            if not any((folder / value).is_file() for folder in folders) and (base / value).is_file():
+                node[key] = str((base / value).resolve())
+        elif isinstance(value, dict):
+            _bases_under(value, cfg_file, base)
+    return node
 
 
 def load_detector_config(cfg_file, base_dir=None):
@@ -16,19 +32,13 @@ def load_detector_config(cfg_file, base_dir=None):
     """
     cfg_file = Path(cfg_file).resolve()
     base = Path(base_dir) if base_dir is not None else project_root(cfg_file)
-    cwd = os.getcwd()
     try:
-        os.chdir(base)
-        return cfg_from_yaml_file(cfg_file)
+        if not cfg_file.is_file():
+            return cfg_from_yaml_file(cfg_file)   # its error names the file
+        return merge_new_config(EasyDict(), _bases_under(_load_yaml(cfg_file), cfg_file, base), source_file=cfg_file)
     except ConfigError as err:
         raise TransferError(f"{err} (base folder for _BASE_CONFIG_: {base}; pass --base_dir "
                             "OpenPCDet/tools for a stock OpenPCDet config kept elsewhere)") from None
-    finally:
-        os.chdir(cwd)
-
-
-def parse_feature_list(text):
-    return [f.strip() for f in str(text).split(",") if f.strip()]
 
 
 def _features_from_cfg(cfg_file):
