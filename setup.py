@@ -12,6 +12,7 @@ setup(
     long_description=Path(__file__).with_name("README.md").read_text(encoding="utf-8"),
     long_description_content_type="text/markdown",
     packages=find_packages(include=["pcdet_bevmae", "pcdet_bevmae.*"]),
+    package_data={"pcdet_bevmae.probe": ["paper_ablations.csv"]},
     python_requires=">=3.9",
     install_requires=[
         # A range, so a CUDA build that is already installed is kept.

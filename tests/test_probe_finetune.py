@@ -241,8 +241,22 @@ def test_demo_ablations_are_the_default_with_one_switch(name):
 
 def test_the_paper_comparisons_name_demo_ablations():
     names = {"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"}
-    assert {a[1] for a in study.ABLATIONS} | {a[2] for a in study.ABLATIONS} == names
-    assert all(pa > pb for _, _, _, pa, pb, _ in study.ABLATIONS)  # the paper's rows all favour a
+    rows = study.paper_comparisons()
+    assert {a[1] for a in rows} | {a[2] for a in rows} == names | {"random"}
+    assert all(pa > pb for _, _, _, pa, pb, _ in rows)  # the paper's rows all favour a
+
+
+def test_every_data_file_of_the_probe_is_package_data():
+    import ast
+
+    setup = ast.parse((REPO / "setup.py").read_text())
+    call = next(node for node in ast.walk(setup)
+                if isinstance(node, ast.Call) and getattr(node.func, "id", "") == "setup")
+    package_data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
+    probe_dir = REPO / "pcdet_bevmae" / "probe"
+    data = sorted(p.name for p in probe_dir.iterdir() if p.is_file() and p.suffix not in (".py", ".pyc"))
+    assert study.PAPER_TABLE.parent == probe_dir and study.PAPER_TABLE.name in data
+    assert sorted(package_data["pcdet_bevmae.probe"]) == data
 
 
 def test_parse_frames():

@@ -16,7 +16,8 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 - `cli`: `tools/probe.py`'s command line
 - `stats`: means over seeds, their t-intervals and paired differences
 - `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head
-- `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture
+- `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture; the
+  paper's numbers it compares with are the data table `paper_ablations.csv`
 - `report`: `--report`, one table from the JSON files of runs split over processes or run later
 - `diagnose`: `--diagnose`, BatchNorm statistics and feature scale per class of a checkpoint's encoder
 """

@@ -6,10 +6,12 @@ run from the checkpoint and one from random init with the same frames, head init
 difference (pre-trained minus random, per seed) with its 95 % t-interval over seeds.
 
 Ablations (`--variant NAME CFG CKPT ...`, one n): every variant's checkpoint and random init under the same
-protocol; each variant against random init, and the paper's comparisons (ABLATIONS) as paired differences with
-their intervals, beside the sign the paper's tables give.
+protocol; each variant against random init, and the paper's comparisons (paper_ablations.csv) as paired
+differences with their intervals, beside the sign the paper's tables give.
 """
 import copy
+import csv
+import functools
 import json
 import time
 from pathlib import Path
@@ -23,18 +25,18 @@ from .run import ProbeSetup, log
 from .stats import mean_interval, paired_interval
 from .sweep_tables import fmt_ci, fmt_mean_sd, plot_sweep, sweep_report
 
-# The paper's ablations (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels): (comparison,
-# variant a, variant b, paper's mAP of a, of b, note). a - b > 0 in the paper for every row. The names are
-# make probe-ablations' variants: `full` the shipped default, each other one switch of it (cfgs/demo/ablations/).
-ABLATIONS = (
-    ("point token on - off", "full", "no_token", 66.70, 66.49, "Table 4"),
-    ("BEV masking - voxel masking", "full", "voxel_masking", 66.70, 66.63, "Table 6"),
-    ("coord. normalized - absolute (no density)", "coord_norm", "coord_abs", 66.20, 65.66, "Table 4"),
-    ("with - without density", "density", "full", 66.70, 66.20, "Table 4"),
-    ("mask ratio 0.7 - 0.5", "full", "ratio_0.5", 66.70, 66.45, "Table 7"),
-    ("mask ratio 0.7 - 0.9", "full", "ratio_0.9", 66.70, 66.52, "Table 7 has 80 %, not 90 %: its 80 % row"),
-)
-PAPER_FULL, PAPER_NONE = 66.70, 65.60
+# The paper's comparisons (Tables 4-7, Waymo L2 mAP after fine-tuning on 20 % of the labels), one a row: the
+# comparison, variants a and b (make probe-ablations' names: `full` the shipped default, each other one switch of
+# it, cfgs/demo/ablations/; `random` no pre-training), the paper's mAP of a and of b, and where the paper has them.
+PAPER_TABLE = Path(__file__).with_name("paper_ablations.csv")
+
+
+@functools.lru_cache(maxsize=None)
+def paper_comparisons():
+    """The rows of PAPER_TABLE, in its order: (comparison, a, b, paper's mAP of a, of b, note)."""
+    with open(PAPER_TABLE, newline="", encoding="utf-8") as f:
+        return tuple((row["comparison"], row["a"], row["b"], float(row["paper_a"]), float(row["paper_b"]),
+                      row["note"]) for row in csv.DictReader(f))
 
 
 def parse_frames(text):
@@ -245,8 +247,7 @@ def ablation_table(records, variants, seeds):
     head = f"{'comparison (a - b)':<42s}  {'paper L2 mAP a - b':>20s}  {'here [95 % CI]':>26s}  direction"
     lines.append(head)
     lines.append("-" * len(head))
-    extra = [("pre-training (full) - none", "full", "random", PAPER_FULL, PAPER_NONE, "Table 4")]
-    for label, a, b, pa, pb, note in list(ABLATIONS) + extra:
+    for label, a, b, pa, pb, note in paper_comparisons():
         if a not in values or b not in values:
             continue
         dm, dsd, dlo, dhi = paired_interval(values[a], values[b])
