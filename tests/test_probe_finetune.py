@@ -243,7 +243,24 @@ def test_the_paper_comparisons_name_demo_ablations():
     names = {"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"}
     rows = study.paper_comparisons()
     assert {a[1] for a in rows} | {a[2] for a in rows} == names | {"random"}
-    assert all(pa > pb for _, _, _, pa, pb, _ in rows)  # the paper's rows all favour a
+
+
+@pytest.mark.parametrize("favoured", ["a", "b"])
+def test_the_ablation_table_reads_each_paper_row_in_the_papers_direction(favoured):
+    """Every paper row has a above b (BEV-MAE's Tables 4, 6, 7). Runs in which every row's a beats its b by the
+    same margin at each seed agree with each of them, with an interval that excludes 0; b beating a is opposite."""
+    ranks = {"density": 4, "full": 3, "coord_norm": 2, "coord_abs": 1}   # a above b in every row; the rest at 0
+    sign = 1 if favoured == "a" else -1
+    names = sorted({"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"})
+    records = [{"variant": name, "seed": s, "probe_map": 0.5 + sign * 0.1 * ranks.get(name, 0) + 0.01 * s}
+               for name in names + ["random"] for s in range(3)]
+    table, summary = study.ablation_table(records, names, [0, 1, 2])
+    paper = [c for c in summary["comparisons"] if "paper" in c]
+    assert [c["comparison"] for c in paper] == [row[0] for row in study.paper_comparisons()]
+    verdict = "agrees (interval excludes 0)" if favoured == "a" else "opposite (interval excludes 0)"
+    for c in paper:
+        assert c["agrees"] == (favoured == "a") and c["interval_excludes_zero"]
+        assert next(line for line in table.splitlines() if line.startswith(c["comparison"])).endswith(verdict)
 
 
 def test_every_data_file_of_the_probe_is_package_data():
