@@ -1,5 +1,6 @@
 """Every config key BEV-MAE adds, with its default, its allowed values and its meaning: the one place each is
-written. `schema.py` checks a config against them and fills the defaults; modules read the checked config.
+written. `schema` checks a config against them and fills the defaults; modules take their settings from
+`schema.resolve`, the same checks on the part they read.
 
 Masking step (an entry of DATA_CONFIG.DATA_PROCESSOR, after transform_points_to_voxels):
     NAME: bev_mae_masking

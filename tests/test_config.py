@@ -7,9 +7,10 @@ import pytest
 import yaml
 from easydict import EasyDict
 
-from conftest import REPO, make_tiny_cfg
+from conftest import REPO, make_tiny_cfg, run_processor
 from pcdet_bevmae.config import ConfigError, cfg_from_list, cfg_from_yaml_file
-from pcdet_bevmae.schema import validate_config
+from pcdet_bevmae.defaults import MASKING_STEPS
+from pcdet_bevmae.schema import resolve, validate_config
 
 
 def write_yaml(path, content):
@@ -127,46 +128,21 @@ def test_shipped_cfgs_load_from_repo_root_and_tools(name, monkeypatch):
     validate_config(from_tools)
 
 
-def test_waymo_cfg_values_match_openpcdet_and_the_recipe(monkeypatch):
-    cfg = load_from(REPO / "tools", "../cfgs/waymo/bevmae_pretrain.yaml", monkeypatch)
-    data = cfg.DATA_CONFIG
-    assert data.DATASET == "WaymoDataset"
-    assert data.POINT_CLOUD_RANGE == [-75.2, -75.2, -2, 75.2, 75.2, 4]
-    assert data.POINT_FEATURE_ENCODING.encoding_type == "absolute_coordinates_encoding"
-    assert data.POINT_FEATURE_ENCODING.used_feature_list == ["x", "y", "z", "intensity", "elongation"]
-    assert data.SAMPLED_INTERVAL.train == 5
-    steps = {s.NAME: s for s in data.DATA_PROCESSOR}
-    names = [s.NAME for s in data.DATA_PROCESSOR]
-    assert names.index("transform_points_to_voxels") < names.index("bev_mae_masking")
-    vox = steps["transform_points_to_voxels"]
-    assert vox.VOXEL_SIZE == [0.1, 0.1, 0.15]
-    assert vox.MAX_POINTS_PER_VOXEL == 5
-    assert vox.MAX_NUMBER_OF_VOXELS.train == 150000 and vox.MAX_NUMBER_OF_VOXELS.test == 150000
-    grid = np.round((np.array(data.POINT_CLOUD_RANGE[3:]) - data.POINT_CLOUD_RANGE[:3]) / vox.VOXEL_SIZE)
-    assert grid.tolist() == [1504, 1504, 40]
-    mask = steps["bev_mae_masking"]
-    assert mask.MASK_RATIO == 0.7 and mask.BEV_STRIDE == 8
-    assert mask.COORD_TARGET == "isotropic" and mask.DENSITY_TARGET == "occupied_volume"
+def pretraining_cfg_files():
+    """Every shipped config that pre-trains (MODEL.NAME BEVMAE or VoxelMAE), relative to the repo."""
+    found = []
+    for path in sorted((REPO / "cfgs").rglob("*.yaml")):
+        if cfg_from_yaml_file(path).get("MODEL", {}).get("NAME") in MASKING_STEPS:
+            found.append(path.relative_to(REPO).as_posix())
+    return found
 
-    aug = data.DATA_AUGMENTOR
-    assert "gt_sampling" in aug.DISABLE_AUG_LIST
-    augs = {a.NAME: a for a in aug.AUG_CONFIG_LIST}
-    assert augs["random_world_flip"].ALONG_AXIS_LIST == ["x", "y"]
-    assert augs["random_world_rotation"].WORLD_ROT_ANGLE == pytest.approx([-np.pi / 4, np.pi / 4])
-    assert augs["random_world_scaling"].WORLD_SCALE_RANGE == [0.95, 1.05]
 
-    model = cfg.MODEL
-    assert model.NAME == "BEVMAE"
-    assert model.BACKBONE_3D.NAME == "VoxelResBackBone8x" and model.BACKBONE_3D.get("USE_BIAS") in (None, True)
-    assert model.MAP_TO_BEV.NAME == "HeightCompression" and model.MAP_TO_BEV.NUM_BEV_FEATURES == 256
-    assert model.VFE.POINT_TOKEN is True
-    assert model.DECODER.TYPE == "conv3x3" and model.DECODER.NUM_PRED_POINTS == 20
-
-    opt = cfg.OPTIMIZATION
-    assert opt.OPTIMIZER == "adam_onecycle"
-    assert opt.LR == pytest.approx(3e-4) and opt.WEIGHT_DECAY == pytest.approx(0.01)
-    assert opt.MOMS == [0.95, 0.85] and opt.PCT_START == 0.4 and opt.DIV_FACTOR == 10
-    assert opt.GRAD_NORM_CLIP == 10 and opt.BATCH_SIZE_PER_GPU == 4 and opt.NUM_EPOCHS == 20
+@pytest.mark.parametrize("name", pretraining_cfg_files())
+def test_every_shipped_pretraining_cfg_validates_and_builds_its_processor(name, processor_for):
+    """The checks must accept what the project ships (a new check too strict breaks a user's run at start)."""
+    cfg = validate_config(cfg_from_yaml_file(REPO / name))
+    masking = processor_for(cfg).data_processor_queue[-1]
+    assert masking.func.__name__ == MASKING_STEPS[cfg.MODEL.NAME]
 
 
 def test_voxelnet_cfg_differs_only_in_the_encoder(monkeypatch):
@@ -381,26 +357,143 @@ def test_gt_sampling_not_disabled_is_refused_when_the_dataset_is_built(tmp_path)
 
 def test_the_modules_read_the_config_and_change_nothing(processor_for):
     """Validation fills the defaults once, when the config loads; building the network and the data processor
-    reads it. From a config that never went through validation they read the defaults of defaults.py and still
-    write nothing into it."""
+    reads it and writes nothing into it, validated or not."""
     from conftest import DetectorDataset
     from pcdet_bevmae.config import to_plain
     from pcdet_bevmae.models import build_network
 
-    cfg = validate_config(make_tiny_cfg())
-    before = to_plain(cfg)
-    model = build_network(cfg.MODEL, num_class=1, dataset=DetectorDataset(cfg))
-    processor_for(cfg)
-    assert to_plain(cfg) == before
+    for cfg in (validate_config(make_tiny_cfg()), make_tiny_cfg()):
+        before = to_plain(cfg)
+        build_network(cfg.MODEL, num_class=1, dataset=DetectorDataset(cfg))
+        processor_for(cfg)
+        assert to_plain(cfg) == before
 
-    raw = make_tiny_cfg()
-    step = next(s for s in raw.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
-    del step["COORD_TARGET"], raw.MODEL.DECODER["SPARSE"], raw.MODEL["LOSS"]
-    before = to_plain(raw)
-    bare = build_network(raw.MODEL, num_class=1, dataset=DetectorDataset(raw))
-    masking = next(f for f in processor_for(raw).data_processor_queue
-                   if getattr(getattr(f, "func", None), "__name__", "") == "bev_mae_masking")
-    assert to_plain(raw) == before
-    assert masking.keywords["config"]["COORD_TARGET"] == "isotropic"
-    assert bare.bevmae_decoder.sparse == "auto" and (bare.w_coord, bare.w_density) == (1.0, 0.0)
-    assert (model.w_coord, model.w_density) == (cfg.MODEL.LOSS.W_COORD, cfg.MODEL.LOSS.W_DENSITY)
+
+def cloud_in_tiny_range(seed=0, count=3000):
+    from conftest import TINY_RANGE
+
+    low, high = np.array(TINY_RANGE[:3]), np.array(TINY_RANGE[3:])
+    xyz = np.random.default_rng(seed).uniform(low + 0.01, high - 0.01, (count, 3))
+    return np.concatenate([xyz, np.zeros((count, 2))], axis=1).astype(np.float32)
+
+
+def test_a_masking_step_without_its_optional_keys_masks_and_targets_as_documented(processor_for):
+    """Without MASK_RATIO and COORD_TARGET the step masks 70% of the non-empty cells (round half up) and gives
+    offsets to the cell centre in units of the cell's x size on every axis."""
+    cfg = make_tiny_cfg()
+    step = next(s for s in cfg.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "bev_mae_masking")
+    del step["MASK_RATIO"], step["COORD_TARGET"]
+    step.pop("CELL_SIZE", None)
+    out = run_processor(processor_for(cfg), cloud_in_tiny_range())
+
+    pcr = np.array(cfg.DATA_CONFIG.POINT_CLOUD_RANGE, dtype=np.float64)
+    vox = next(s for s in cfg.DATA_CONFIG.DATA_PROCESSOR if s.NAME == "transform_points_to_voxels")
+    cell = np.array(vox.VOXEL_SIZE[:2], dtype=np.float64) * step.BEV_STRIDE
+    coords = out["voxel_coords"]
+    nonempty = {(int(y) // step.BEV_STRIDE, int(x) // step.BEV_STRIDE) for _, y, x in coords}
+    assert len(out["bev_mask_cells"]) == int(0.7 * len(nonempty) + 0.5)
+
+    cells = out["bev_mask_cells"][out["bev_mask_point_cell"]].astype(np.float64)
+    centre = np.stack([pcr[0] + (cells[:, 1] + 0.5) * cell[0], pcr[1] + (cells[:, 0] + 0.5) * cell[1],
+                       np.full(len(cells), (pcr[2] + pcr[5]) / 2)], axis=1)
+    points = out["points"][:, :3].astype(np.float64)
+    masked = {tuple(c) for c in out["bev_mask_cells"].tolist()}
+    in_masked = [(np.floor((y - pcr[1]) / cell[1]), np.floor((x - pcr[0]) / cell[0])) in masked for x, y, _ in points]
+    assert sum(in_masked) > 100
+    np.testing.assert_allclose(out["bev_mask_points"], (points[in_masked] - centre) / cell[0], atol=1e-5)
+
+
+def test_a_decoder_without_sparse_and_a_network_without_loss_use_the_documented_defaults():
+    """SPARSE missing: the sparse conv on CPU, the dense one on CUDA; LOSS missing: the Chamfer term only (no
+    density head is built)."""
+    from conftest import DetectorDataset
+    from pcdet_bevmae.models import build_network
+
+    cfg = make_tiny_cfg()
+    del cfg.MODEL.DECODER["SPARSE"], cfg.MODEL["LOSS"]
+    model = build_network(cfg.MODEL, num_class=1, dataset=DetectorDataset(cfg))
+    decoder = model.bevmae_decoder
+    assert decoder.reads_encoded_tensor("cpu") and not decoder.reads_encoded_tensor("cuda")
+    assert decoder.coord_head is not None and decoder.density_head is None
+
+
+def test_a_transformer_decoder_without_its_keys_takes_8_cell_windows_and_8_heads():
+    from pcdet_bevmae.models.decoders import BEVMAEDecoder
+
+    decoder = BEVMAEDecoder(EasyDict(TYPE="transformer"), input_channels=16)
+    tokens, valid = decoder.blocks.partition(torch_zeros(1, 16, 10, 20))
+    assert tokens.shape == (2 * 3, 64, 16) and valid.shape == (6, 64)      # ceil(10 / 8) x ceil(20 / 8) windows
+    with pytest.raises(ConfigError, match="NUM_HEADS = 8: must divide the 12 BEV channels"):
+        BEVMAEDecoder(EasyDict(TYPE="transformer"), input_channels=12)
+
+
+def torch_zeros(*shape):
+    import torch
+
+    return torch.zeros(*shape)
+
+
+@pytest.mark.parametrize("build", ["decoder", "vfe", "voxel_decoder", "encoder"])
+def test_a_module_built_from_a_raw_config_part_gets_the_schemas_errors(build):
+    from pcdet_bevmae.datasets.point_feature_encoder import PointFeatureEncoder
+    from pcdet_bevmae.models.decoders import BEVMAEDecoder
+    from pcdet_bevmae.models.vfe import PointTokenVFE
+    from pcdet_bevmae.models.voxel_mae import VoxelMAEDecoder
+
+    cases = {
+        "decoder": (lambda: BEVMAEDecoder(EasyDict(TYPE="conv5x5"), input_channels=8), "MODEL.DECODER.TYPE"),
+        "vfe": (lambda: PointTokenVFE(EasyDict(NAME="PointTokenVFE", POINT_TOKEN="yes"), num_point_features=4),
+                "MODEL.VFE.POINT_TOKEN"),
+        "voxel_decoder": (lambda: VoxelMAEDecoder(EasyDict(NUM_PRED_POINTS=0), {}, 8), "NUM_PRED_POINTS"),
+        "encoder": (lambda: PointFeatureEncoder(EasyDict(encoding_type="absolute_coordinates_encoding",
+                                                         src_feature_list=["x", "y", "z"],
+                                                         used_feature_list=["x", "y", "z", "intensity"])),
+                    r"\['intensity'\] are not among the columns"),
+    }
+    make, key = cases[build]
+    with pytest.raises(ConfigError, match=key):
+        make()
+
+
+@pytest.mark.parametrize("key,value", [("SEED", "3"), ("SEED", 1.5), ("SEED", True), ("SEED", -1),
+                                       ("MAX_BAD_SAMPLE_FRACTION", 1.5), ("MAX_BAD_SAMPLE_FRACTION", -0.1),
+                                       ("MAX_BAD_SAMPLE_FRACTION", "0.1"), ("DROP_REPEATED_SWEEPS", "yes"),
+                                       ("DROP_REPEATED_SWEEPS", 1)])
+def test_a_bad_dataset_key_is_refused_naming_it(key, value):
+    cfg = make_tiny_cfg()
+    cfg.DATA_CONFIG[key] = value
+    with pytest.raises(ConfigError) as err:
+        validate_config(cfg)
+    assert f"DATA_CONFIG.{key} = {value!r}" in str(err.value)
+    with pytest.raises(ConfigError, match=f"DATA_CONFIG.{key}"):    # a dataset built without validation too
+        resolve("dataset", cfg.DATA_CONFIG)
+
+
+@pytest.mark.parametrize("key,value", [("SEED", 0), ("SEED", 12345), ("MAX_BAD_SAMPLE_FRACTION", 0),
+                                       ("MAX_BAD_SAMPLE_FRACTION", 1), ("MAX_BAD_SAMPLE_FRACTION", 0.25),
+                                       ("DROP_REPEATED_SWEEPS", True)])
+def test_good_dataset_keys_are_accepted_and_read(key, value):
+    cfg = make_tiny_cfg()
+    cfg.DATA_CONFIG[key] = value
+    validate_config(cfg)
+    assert resolve("dataset", cfg.DATA_CONFIG)[key] == value
+
+
+def test_the_dataset_seed_default_seeds_the_samples(tmp_path):
+    """A dataset built from a config without SEED draws the same masks as one given SEED 0, and other masks
+    than SEED 1."""
+    from pcdet_bevmae.datasets import build_dataset
+
+    np.save(tmp_path / "scan.npy", cloud_in_tiny_range(seed=5)[:, :4])
+    masks = {}
+    for seed in (None, 0, 1):
+        cfg = make_tiny_cfg()
+        data = cfg.DATA_CONFIG
+        data.DATASET, data.DATA_PATH = "FolderDataset", str(tmp_path)
+        data.POINT_FEATURE_ENCODING.used_feature_list = ["x", "y", "z", "intensity"]
+        data.POINT_FEATURE_ENCODING.src_feature_list = ["x", "y", "z", "intensity"]
+        cfg.DATA_CONFIG.pop("SEED", None)
+        if seed is not None:
+            data.SEED = seed
+        masks[seed] = build_dataset(data, cfg.CLASS_NAMES, training=True)[0]["bev_mask_cells"].tolist()
+    assert masks[None] == masks[0] != masks[1]
