@@ -20,11 +20,11 @@ import torch
 from ..backends.dist import gather_objects, init_distributed, is_distributed, max_parameter_spread
 from ..checkpoints.files import find_resume_checkpoint, load_checkpoint, load_model_state
 from ..config import ConfigError, cfgs_folder, log_config_to_file, project_root
-from ..defaults import DATA_DEFAULTS, MASKING_STEPS
+from ..defaults import MASKING_STEPS
 from ..models.amp import keep_input_layer_fp32, training_amp
 from ..models.sync_bn import convert_sync_batchnorm
 from ..processor.sample_rng import seed_global_rngs
-from ..schema import load_config, validate_config
+from ..schema import load_config, resolve, validate_config
 from ..transfer.load import load_pretrained
 from ..version import add_version_flag
 from .midepoch import Position
@@ -264,7 +264,7 @@ def train(args, run, model, optimizer, loader, sampler, scaler, start_epoch, sta
             model, optimizer, loader, sampler, scheduler, optim_cfg, run.device, start_epoch, run.epochs, start_iter,
             run.rank, run.tb_log, run.ckpt_dir, logger, ckpt_save_interval=args.ckpt_save_interval,
             max_ckpt_save_num=args.max_ckpt_save_num, scaler=scaler,
-            max_bad_fraction=cfg.DATA_CONFIG.get("MAX_BAD_SAMPLE_FRACTION", DATA_DEFAULTS["MAX_BAD_SAMPLE_FRACTION"]),
+            max_bad_fraction=resolve("dataset", cfg.DATA_CONFIG).MAX_BAD_SAMPLE_FRACTION,
             show_bar=not args.no_progress,
             warmup=warmup, amp_dtype=run.amp_dtype, picture=picture, cfg=cfg, position=position,
             keeper=Keeper(signals, args.ckpt_save_iters, 60 * args.ckpt_save_minutes, args.max_ckpt_save_num))

@@ -27,8 +27,8 @@ import numpy as np
 import torch
 
 from ..backends.dist import world_size
-from ..defaults import DATA_DEFAULTS
 from ..processor.sample_rng import STREAM_HOST_NUMPY, make_rng_key, seed_global_rngs
+from ..schema import resolve
 
 ATTR = "_bevmae_identity"
 MAX_WORKERS = 256
@@ -69,7 +69,7 @@ class SampleIdentity:
 
 def attach(dataset, dataset_cfg):
     """Give a BEV-MAE dataset its identity (seed from DATA_CONFIG.SEED) and wrap its class's `__getitem__`."""
-    seed = dataset_cfg.get("SEED", DATA_DEFAULTS["SEED"]) if hasattr(dataset_cfg, "get") else DATA_DEFAULTS["SEED"]
+    seed = resolve("dataset", dataset_cfg if hasattr(dataset_cfg, "get") else None).SEED
     setattr(dataset, ATTR, SampleIdentity(type(dataset), seed, world_size=world_size()))
 
 
