@@ -216,7 +216,7 @@ def run_in_process(call):
     return Finished(code, out.getvalue(), err.getvalue())
 
 
-def run_script(path, argv, cwd=None, run_name="__main__"):
+def run_python(path, argv, cwd=None, run_name="__main__"):
     """`python path *argv` (or, with a dotted `path`, `python -m path *argv`) in this process, from `cwd`."""
     saved_argv, saved_path, saved_cwd = list(sys.argv), list(sys.path), os.getcwd()
 
@@ -237,7 +237,7 @@ def run_script(path, argv, cwd=None, run_name="__main__"):
 
 def train_in_process(argv, cwd=None):
     """`python tools/train.py *argv` in this process (no DataLoader workers, one rank)."""
-    return run_script(REPO / "tools" / "train.py", argv, cwd=cwd)
+    return run_python(REPO / "tools" / "train.py", argv, cwd=cwd)
 
 
 # ------------------------------------------------------------------------------ generated data, one per session

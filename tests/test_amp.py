@@ -18,6 +18,7 @@ from conftest import make_tiny_cfg
 from pcdet_bevmae.backends import spconv_cpu
 from pcdet_bevmae.checkpoints.files import checkpoint_state, save_checkpoint
 from pcdet_bevmae.engine.optimization import build_optimizer
+from pcdet_bevmae.engine.trainer import _optimizer_step
 from pcdet_bevmae.models.amp import amp_settings, cpu_has_fast_bf16, keep_input_layer_fp32, training_amp
 from pcdet_bevmae.models.encoders import VoxelResBackBone8x
 from pcdet_bevmae.models.losses import density_loss, masked_chamfer
@@ -123,27 +124,17 @@ def test_training_steps_under_cpu_autocast(variant, dtype, tmp_path, one_thread)
         assert loss.dtype == torch.float32 and math.isfinite(loss.item())
         losses.append(loss.item())
         before = [p.detach().clone() for p in model.parameters()]
-        if scaler is not None:
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
-        else:
-            loss.backward()
+        scale = scaler.get_scale() if scaler is not None else None
+        _optimizer_step(model, optimizer, loss, scaler, cfg.OPTIMIZATION.GRAD_NORM_CLIP)   # the trainer's step
         grads = [p.grad for p in model.parameters() if p.grad is not None]
         assert grads and all(g.dtype == torch.float32 for g in grads)
-        finite = all(torch.isfinite(g).all() for g in grads)
-        if scaler is None:
-            assert finite
-            optimizer.step()
-        else:
+        if not all(torch.isfinite(g).all() for g in grads):
             # fp16 gradients scaled by 2^16 may overflow at first: the scaler then skips the step and halves the
-            # scale, exactly as on CUDA.
-            scale = scaler.get_scale()
-            scaler.step(optimizer)
-            scaler.update()
-            if not finite:
-                assert scaler.get_scale() == scale / 2
-                assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
-                continue
+            # scale, exactly as on CUDA. Without a scaler every gradient must be finite.
+            assert scaler is not None and scaler.get_scale() == scale / 2
+            assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
+            continue
+        assert not all(torch.equal(p, q) for p, q in zip(model.parameters(), before))
         taken += 1
         if taken == 2:
             break
@@ -199,16 +190,13 @@ AUTO_ON_THIS_CPU = "bfloat16 autocast;" if FAST_BF16 else None
 
 @pytest.mark.parametrize("amp_dtype,expect", [("auto", AUTO_ON_THIS_CPU), ("bfloat16", "bfloat16 autocast;"),
                                               ("float16", "float16 autocast with a GradScaler")])
-def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path):
+def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path, demo_scans):
     """`tools/train.py --use_amp` end to end on generated scans: CPU bf16 by default where the CPU has fast bf16,
     fp32 with one log line where it has not; bf16 or fp16 + GradScaler (CUDA's path) on request."""
-    from pcdet_bevmae.demo import write_folder
-    from test_faults import folder_cmd, run
+    from test_faults import folder_args, train
 
-    scans = tmp_path / "scans"
-    write_folder(scans, num_frames=4, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
     out = tmp_path / "run"
-    log = run(folder_cmd(out, scans, "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
+    log = train(folder_args(out, demo_scans(4), "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
     if expect is None:
         assert log.count("--use_amp: training in fp32: this CPU") == 1 and "AMP on cpu" not in log
     else:

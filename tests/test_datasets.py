@@ -1,27 +1,27 @@
 """Scan readers (processed Waymo, folder of scans), bad-file handling, and the label-free augmentations."""
 import pickle
+import re
 
 import numpy as np
 import pytest
 from easydict import EasyDict
 
-from pcdet_bevmae import datasets
 from pcdet_bevmae.config import ConfigError
 from pcdet_bevmae.datasets import build_dataset
 from pcdet_bevmae.datasets.dataset import collate_batch
-from pcdet_bevmae.datasets.registry import READERS
 
 SYMMETRIC_RANGE = [-3.2, -3.2, -2.0, 3.2, 3.2, 4.0]
 TAG = "waymo_processed_data_v0_5_0"
 
 
-def test_dataset_names_are_the_readers_and_combined_dataset(tiny_cfg):
-    assert sorted(READERS) == ["FolderDataset", "KittiDataset", "NuScenesDataset", "WaymoDataset"]
-    assert datasets.__all__ == {**READERS, "CombinedDataset": datasets.CombinedDataset}
+def test_an_unknown_dataset_name_is_refused_with_every_name_a_config_can_give(tiny_cfg):
     cfg = tiny_cfg()
     cfg.DATA_CONFIG.DATASET = "LyftDataset"
-    with pytest.raises(ConfigError, match="CombinedDataset"):  # the message lists every name a config can give
+    with pytest.raises(ConfigError) as err:
         build_dataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES)
+    listed = re.search(r"pcdet_bevmae reads \[(.*)\]", str(err.value)).group(1)
+    assert sorted(name.strip(" '") for name in listed.split(",")) == [
+        "CombinedDataset", "FolderDataset", "KittiDataset", "NuScenesDataset", "WaymoDataset"]
 
 
 # ---------------------------------------------------------------------------------------------- Waymo

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from pcdet_bevmae.demo import write_folder
 from processes import run_group
 from train_hooks import hooks
 
@@ -38,10 +37,8 @@ def launch(cmd, inject=None, timeout=240):
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("scans")
-    write_folder(folder, num_frames=NUM_SCANS, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
-    return folder
+def scans(demo_scans):
+    return demo_scans(NUM_SCANS)
 
 
 def test_nan_on_one_rank_skips_that_iteration_on_both(tmp_path, scans):

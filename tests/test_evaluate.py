@@ -1,11 +1,10 @@
 """tools/evaluate.py: OpenPCDet's test.py command line from ours, and the message without OpenPCDet."""
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from conftest import run_python
 from pcdet_bevmae.openpcdet import bridge as openpcdet
 from pcdet_bevmae.openpcdet.evaluate import openpcdet_test_argv
 
@@ -32,8 +31,8 @@ def test_paths_become_those_test_py_reads_from_its_tools_folder(tmp_path, monkey
 
 
 def run_evaluate(*argv):
-    return subprocess.run([sys.executable, str(REPO / "tools" / "evaluate.py"), *argv], capture_output=True,
-                          text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), timeout=120)
+    """`python tools/evaluate.py *argv`, in this process."""
+    return run_python(REPO / "tools" / "evaluate.py", argv)
 
 
 @pytest.mark.skipif(openpcdet.pcdet_importable(), reason="OpenPCDet is importable here")

@@ -10,20 +10,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pcdet_bevmae.demo import write_folder
-from processes import kill_group, run_group
+from conftest import copy_of, train_in_process
+from processes import kill_group
 from test_models import ListDataset
 
 REPO = Path(__file__).resolve().parents[1]
 CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
 
 
-def folder_cmd(out_dir, data, *extra, epochs=1, prefix=None, sets=()):
-    cmd = prefix or [sys.executable, str(REPO / "tools" / "train.py")]
-    return cmd + ["--cfg_file", str(CFG), "--workers", "0", "--epochs", str(epochs), "--output_dir", str(out_dir),
-                  "--no_progress", "--batch_size", "2", *extra, "--set", "DATA_CONFIG.DATASET", "FolderDataset",
-                  "DATA_CONFIG.DATA_PATH", str(data), "DATA_CONFIG.SAMPLED_INTERVAL.train", "1",
-                  "DATA_CONFIG.POINT_CLOUD_RANGE", "[-12.8,-12.8,-2,12.8,12.8,4]", *sets]
+def folder_args(out_dir, data, *extra, epochs=1, sets=()):
+    """tools/train.py's arguments for a run on a folder of scans, 2 scans a step."""
+    return ["--cfg_file", str(CFG), "--workers", "0", "--epochs", str(epochs), "--output_dir", str(out_dir),
+            "--no_progress", "--batch_size", "2", *extra, "--set", "DATA_CONFIG.DATASET", "FolderDataset",
+            "DATA_CONFIG.DATA_PATH", str(data), "DATA_CONFIG.SAMPLED_INTERVAL.train", "1",
+            "DATA_CONFIG.POINT_CLOUD_RANGE", "[-12.8,-12.8,-2,12.8,12.8,4]", *sets]
 
 
 def env():
@@ -31,18 +31,16 @@ def env():
                 PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
 
 
-def run(cmd, expect_ok=True):
-    proc = run_group(cmd, env(), 600)
-    out = proc.stdout + proc.stderr
-    assert (proc.returncode == 0) == expect_ok, out[-4000:]
-    return out
+def train(args, expect_ok=True):
+    """tools/train.py with `args`, in this process; its log."""
+    finished = train_in_process(args)
+    assert (finished.returncode == 0) == expect_ok, finished.output[-4000:]
+    return finished.output
 
 
 @pytest.fixture
-def scans(tmp_path):
-    folder = tmp_path / "scans"
-    write_folder(folder, num_frames=12, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
-    return folder
+def scans(tmp_path, demo_scans):
+    return copy_of(demo_scans(12), tmp_path / "scans")
 
 
 def test_a_few_bad_scans_are_replaced_and_counted(tmp_path, scans):
@@ -51,7 +49,7 @@ def test_a_few_bad_scans_are_replaced_and_counted(tmp_path, scans):
     points[:7, 0] = np.nan
     points[7:9, 2] = np.inf
     points.tofile(scans / "000005.bin")
-    log = run(folder_cmd(tmp_path / "run", scans))
+    log = train(folder_args(tmp_path / "run", scans))
     assert "bad sample replaced" in log and "000003.bin" in log
     assert "bad samples 1," in log  # exactly one of the 12 scans
     dropped = int(re.search(r"NaN / inf points dropped (\d+)", log).group(1))
@@ -61,21 +59,21 @@ def test_a_few_bad_scans_are_replaced_and_counted(tmp_path, scans):
 def test_too_many_bad_scans_stop_the_run_naming_them(tmp_path, scans):
     for name in ("000001.bin", "000004.bin"):
         (scans / name).write_bytes(b"")
-    log = run(folder_cmd(tmp_path / "run", scans), expect_ok=False)
+    log = train(folder_args(tmp_path / "run", scans), expect_ok=False)
     assert "more than 10%" in log and "000001.bin" in log and "MAX_BAD_SAMPLE_FRACTION" in log
 
 
-def test_non_finite_losses_skip_steps_then_stop(tmp_path, scans):
+def test_non_finite_losses_skip_steps_then_stop(tmp_path, demo_scans):
     sets = ["OPTIMIZATION.OPTIMIZER", "sgd", "OPTIMIZATION.LR", "1e30", "OPTIMIZATION.GRAD_NORM_CLIP", str(10 ** 30)]
-    log = run(folder_cmd(tmp_path / "run", scans, "--batch_size", "1", sets=sets), expect_ok=False)
+    log = train(folder_args(tmp_path / "run", demo_scans(12), "--batch_size", "1", sets=sets), expect_ok=False)
     assert "non-finite loss" in log and "step skipped" in log
     assert "5 non-finite losses in a row" in log
 
 
-def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, scans):
+def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, demo_scans):
     script = [str(REPO / "tools" / "scripts" / "dist_train.sh"), "2"]
     out = tmp_path / "run"
-    proc = subprocess.Popen(folder_cmd(out, scans, "--dist_timeout", "60", epochs=50, prefix=script),
+    proc = subprocess.Popen(script + folder_args(out, demo_scans(12), "--dist_timeout", "60", epochs=50),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env(), start_new_session=True)
     try:
         deadline = time.time() + 240
@@ -95,12 +93,16 @@ def test_a_dead_rank_ends_the_run_in_bounded_time(tmp_path, scans):
         kill_group(proc.pid)    # the launcher may be gone and a rank still asleep in its group
 
 
-def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, scans):
-    script = [str(REPO / "tools" / "scripts" / "dist_train.sh"), "2"]
-    cmd = folder_cmd(tmp_path / "run", scans, prefix=script)
-    cmd[cmd.index("--batch_size") + 1] = "3"
-    log = run(cmd, expect_ok=False)
+def test_total_batch_not_divisible_by_the_ranks_is_refused(tmp_path, demo_scans, monkeypatch):
+    """Refused once the ranks are known: here the 2 ranks that torchrun's environment gives."""
+    from pcdet_bevmae.engine import train_cli
+
+    monkeypatch.setattr(train_cli, "init_distributed", lambda *args, **kwargs: (2, 0, 0))
+    args = folder_args(tmp_path / "run", demo_scans(12), "--launcher", "pytorch")
+    args[args.index("--batch_size") + 1] = "3"
+    log = train(args, expect_ok=False)
     assert "--batch_size 3 is the total over 2 ranks and must be divisible by it" in log
+    assert not (tmp_path / "run" / "ckpt").exists()
 
 
 @pytest.mark.parametrize("workers", [0, 1])

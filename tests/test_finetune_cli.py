@@ -1,14 +1,12 @@
 """tools/finetune.py without OpenPCDet: what it says for a detector config, a pre-training config and a broken
 one, and the command line the hand-off gives OpenPCDet's train.py for --batch_size and --dist_timeout (the
 hand-off itself, with OpenPCDet, is in test_openpcdet_bridge.py)."""
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from easydict import EasyDict
 
+from conftest import run_python
 from pcdet_bevmae.openpcdet import bridge as openpcdet
 from pcdet_bevmae.openpcdet import train as openpcdet_train
 
@@ -24,8 +22,8 @@ def detector_cfg(tmp_path):
 
 
 def run_finetune(*argv):
-    return subprocess.run([sys.executable, str(FINETUNE), *map(str, argv)], capture_output=True, text=True,
-                          env=dict(os.environ, PYTHONWARNINGS="ignore"), timeout=120)
+    """`python tools/finetune.py *argv`, in this process."""
+    return run_python(FINETUNE, argv)
 
 
 @pytest.mark.skipif(HAVE_PCDET, reason="OpenPCDet is importable here")

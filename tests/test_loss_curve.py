@@ -1,12 +1,11 @@
 """The event-file reader against files tensorboardX writes, and the window means by hand."""
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 from tensorboardX import SummaryWriter
 
+from conftest import run_python
 from pcdet_bevmae.viz.loss_curve import EventFileError, read_scalars, window_means
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,8 +54,7 @@ def test_no_event_file_and_a_corrupt_one_are_named(tmp_path):
 
 def test_the_tool_prints_the_windows(tmp_path):
     write_run(tmp_path / "run" / "tensorboard", [float(v) for v in range(20, 0, -1)])
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "loss_curve.py"), str(tmp_path / "run"),
-                           "--windows", "4"], capture_output=True, text=True)
+    proc = run_python(REPO / "tools" / "loss_curve.py", [tmp_path / "run", "--windows", "4"])
     assert proc.returncode == 0, proc.stderr
     assert "1-5: 18.0000" in proc.stdout and "16-20: 3.0000" in proc.stdout
     assert "last window / the one before: 0.375" in proc.stdout   # 3 / 8
@@ -65,7 +63,6 @@ def test_the_tool_prints_the_windows(tmp_path):
 def test_the_tool_reads_the_fine_tuning_loss_of_a_probe_json(tmp_path):
     path = tmp_path / "sweep.json"
     path.write_text('{"runs": [{"init": "random", "train_frames": 8, "seed": 3, "loss_curve": [4, 3, 2, 1]}]}')
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "loss_curve.py"), str(path), "--windows", "2"],
-                          capture_output=True, text=True)
+    proc = run_python(REPO / "tools" / "loss_curve.py", [path, "--windows", "2"])
     assert proc.returncode == 0, proc.stderr
     assert "random frames 8 seed 3: 4 iterations" in proc.stdout and "1-2: 3.5000  3-4: 1.5000" in proc.stdout

@@ -6,9 +6,6 @@ official BEV_MAE_res module (mask_token, decoder, coor_conv, num_conv: 12 keys);
 scalars, as OpenPCDet's one-cycle schedule leaves them; `epoch`, `it`, `version` 'pcdet+0.5.2+...'; written in
 torch's legacy format, as OpenPCDet writes it. No feature list, config or encoder class is stored.
 """
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,12 +13,13 @@ import pytest
 import torch
 from easydict import EasyDict
 
+from conftest import run_python
 from pcdet_bevmae.checkpoints.files import load_checkpoint
 from pcdet_bevmae.transfer import load_pretrained
 from pcdet_bevmae.models import BACKBONES_3D
 
 from test_probe import _demo_cfg, _opts, tiny_scenes  # noqa: F401 (tiny_scenes: a fixture)
-from test_train_cli import run as train_run, train_cmd, waymo_root  # noqa: F401 (waymo_root: a fixture)
+from test_train_cli import train, train_args
 from test_transfer import STOCK_TABLES, det_tree, run_check, table_fingerprint  # noqa: F401 (det_tree: a fixture)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,8 +123,7 @@ def test_pretrained_model_loads_the_encoder_and_names_the_rest(official, tmp_pat
 def test_export_pretrained_on_it(official, det_tree, tmp_path):
     path, model_state = official
     out = tmp_path / "bevmae_waymo_backbone.pth"
-    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(path), "--out", str(out)],
-                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    proc = run_python(TOOLS / "export_pretrained.py", ["--ckpt", path, "--out", out])
     assert proc.returncode == 0, proc.stderr
     assert "a guess from the first layer's width (5 input channels" in proc.stdout
     assert "left out 13 keys: global_step (1), backbone_3d.* (12)" in proc.stdout
@@ -140,8 +137,7 @@ def test_export_pretrained_on_it(official, det_tree, tmp_path):
     assert code == 0 and "backbone_3d: 142/142" in text
     # an xyz-only detector: the first layer sliced by the (guessed) names
     xyz = tmp_path / "xyz.pth"
-    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(path), "--out", str(xyz),
-                           "--keep_features", "x,y,z"], capture_output=True, text=True)
+    proc = run_python(TOOLS / "export_pretrained.py", ["--ckpt", path, "--out", xyz, "--keep_features", "x,y,z"])
     assert proc.returncode == 0, proc.stderr
     first = torch.load(xyz, weights_only=True)["model_state"]["backbone_3d.conv_input.0.weight"]
     assert torch.equal(first, model_state["backbone_3d.conv_input.0.weight"][..., :3])
@@ -161,8 +157,8 @@ def test_probe_reads_it(official, tiny_scenes):
 
 def test_train_pretrained_model_command_line(official, waymo_root, tmp_path):
     """`tools/train.py --pretrained_model official.pth`: the log gives 142/142 for backbone_3d and names the 12."""
-    log = train_run(train_cmd(tmp_path / "run", waymo_root, "--pretrained_model", str(official[0]), "--batch_size", "2",
-                              epochs=1))
+    log = train(train_args(tmp_path / "run", waymo_root, "--pretrained_model", str(official[0]), "--batch_size", "2",
+                           epochs=1))
     assert "backbone_3d: 142/142" in log
     ignored = next(line for line in log.splitlines() if "Ignored 12 checkpoint keys not in the model" in line)
     assert all(f"backbone_3d.{k}" in ignored for k in OFFICIAL_HEADS)

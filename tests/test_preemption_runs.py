@@ -18,10 +18,9 @@ from pathlib import Path
 
 import pytest
 
-from pcdet_bevmae.demo import write_folder
 from processes import act_when, kill_when_written, rank_processes, run_group
 from test_resume import assert_same_state, mask_lines
-from test_train_cli import load, train_cmd, waymo_root  # noqa: F401 (fixture)
+from test_train_cli import load, train, train_args, train_cmd
 from train_hooks import hooks
 
 REPO = Path(__file__).resolve().parents[1]
@@ -45,14 +44,14 @@ def assert_same_run(got_path, want_path):
 
 
 @pytest.mark.parametrize("workers", [0, 2])
-def test_kill_after_a_mid_epoch_checkpoint_resumes_the_epoch_exactly(workers, tmp_path, waymo_root):  # noqa: F811
+def test_kill_after_a_mid_epoch_checkpoint_resumes_the_epoch_exactly(workers, tmp_path, waymo_root, monkeypatch,
+                                                                    one_thread):
     """4 iterations an epoch, 2 epochs, a checkpoint every 3 iterations: checkpoint_iter_3 (replaced by the
     epoch-1 file at iteration 4), checkpoint_iter_6 (epoch 2, iteration 2). Killed there, then resumed."""
     flags = ("--fix_random_seed", "--workers", str(workers), "--batch_size", "1", "--ckpt_save_iters", "3")
     straight, stopped = tmp_path / "straight", tmp_path / "stopped"
-    proc = subprocess.run(train_cmd(straight, waymo_root, *flags, epochs=2), capture_output=True, text=True,
-                          env=hooked_env(tmp_path / "masks_straight"), timeout=300)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    hooks.record_masks_here(monkeypatch, tmp_path / "masks_straight")
+    train(train_args(straight, waymo_root, *flags, epochs=2))   # the uninterrupted run, in this process
     assert sorted(p.name for p in (straight / "ckpt").iterdir()) == ["checkpoint_epoch_1.pth", "checkpoint_epoch_2.pth"]
 
     cmd = train_cmd(stopped, waymo_root, *flags, epochs=2)
@@ -77,10 +76,8 @@ def test_kill_after_a_mid_epoch_checkpoint_resumes_the_epoch_exactly(workers, tm
 
 
 @pytest.fixture(scope="module")
-def scans(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("scans")
-    write_folder(folder, num_frames=NUM_SCANS, seed=5, fmt="bin", num_beams=16, azimuth_steps=512, progress=False)
-    return folder
+def scans(demo_scans):
+    return demo_scans(NUM_SCANS)
 
 
 def dist_args(out_dir, data, workers=0, *extra):

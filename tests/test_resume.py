@@ -8,8 +8,8 @@ import subprocess
 import pytest
 import torch
 
-from test_train_cli import load, run, train_cmd, waymo_root  # noqa: F401 (fixture)
 from processes import kill_at_first_checkpoint
+from test_train_cli import load, train, train_args, train_cmd
 from train_hooks import hooks
 
 BATCH = 2
@@ -44,12 +44,11 @@ def kill_after_first_epoch(cmd, out, env):
 
 
 @pytest.mark.parametrize("workers", [0, 2])
-def test_resume_after_kill_equals_an_uninterrupted_run(workers, tmp_path, waymo_root):  # noqa: F811
+def test_resume_after_kill_equals_an_uninterrupted_run(workers, tmp_path, waymo_root, monkeypatch, one_thread):
     flags = ("--fix_random_seed", "--workers", str(workers), "--batch_size", str(BATCH))
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    proc = subprocess.run(train_cmd(straight, waymo_root, *flags, epochs=2), capture_output=True, text=True,
-                          env=hooked_env(tmp_path / "masks_straight"), timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    hooks.record_masks_here(monkeypatch, tmp_path / "masks_straight")
+    train(train_args(straight, waymo_root, *flags, epochs=2))   # the uninterrupted run, in this process
     cmd = train_cmd(resumed, waymo_root, *flags, epochs=2)
     kill_after_first_epoch(cmd, resumed, hooked_env(tmp_path / "masks_killed"))
     proc = subprocess.run(cmd, capture_output=True, text=True, env=hooked_env(tmp_path / "masks_resumed"),
@@ -71,14 +70,14 @@ def test_resume_after_kill_equals_an_uninterrupted_run(workers, tmp_path, waymo_
     assert epoch1 != epoch2  # epoch 2 draws its own masks
 
 
-def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):  # noqa: F811
+def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):
     """fp16 AMP on the CPU (CUDA's path: autocast + GradScaler). The epoch-1 checkpoint holds the scaler's
     state; set to a scale and growth count the run cannot reach by itself, the resumed epoch continues from
     them: after its steps without overflow the count has grown by their number and the scale is unchanged."""
     out = tmp_path / "run"
     amp = ("--use_amp", "--batch_size", str(BATCH))
     sets = ["OPTIMIZATION.AMP_DTYPE", "float16"]
-    run(train_cmd(out, waymo_root, *amp, epochs=1, extra_set=sets))
+    train(train_args(out, waymo_root, *amp, epochs=1, extra_set=sets))
     path = out / "ckpt" / "checkpoint_epoch_1.pth"
     state = load(path)
     steps = state["it"]
@@ -86,7 +85,7 @@ def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):  # n
     assert state["scaler_state"]["scale"] <= 2.0 ** 16
     state["scaler_state"].update(scale=4.0, _growth_tracker=100)
     torch.save(state, path)
-    log = run(train_cmd(out, waymo_root, *amp, epochs=2, extra_set=sets))
+    log = train(train_args(out, waymo_root, *amp, epochs=2, extra_set=sets))
     assert "resumed from" in log
     scaler = load(out / "ckpt" / "checkpoint_epoch_2.pth")["scaler_state"]
     assert scaler["scale"] == 4.0 and scaler["_growth_tracker"] == 100 + steps

@@ -1,15 +1,14 @@
 """python -m pcdet_bevmae.openpcdet.run_scripts SCRIPT: one of OpenPCDet's scripts run as `python SCRIPT` would,
 with its folder on sys.path and OpenPCDet's numpy-scalar checkpoints readable; without OpenPCDet, the fix."""
 import json
-import os
 import pickle
-import subprocess
 import sys
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import run_python
 from pcdet_bevmae.openpcdet import bridge as openpcdet
 from pcdet_bevmae.openpcdet.run_scripts import run_script
 
@@ -22,8 +21,8 @@ json.dump({"argv": sys.argv, "sibling": sibling.NAME, "lr": float(state["lr"])},
 
 
 def run_module(*argv):
-    return subprocess.run([sys.executable, "-m", "pcdet_bevmae.openpcdet.run_scripts", *map(str, argv)],
-                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), timeout=120)
+    """`python -m pcdet_bevmae.openpcdet.run_scripts *argv`, in this process."""
+    return run_python("pcdet_bevmae.openpcdet.run_scripts", argv)
 
 
 def test_the_script_runs_as_python_would_run_it_and_reads_numpy_scalars(tmp_path):

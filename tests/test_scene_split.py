@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import run_python
 from pcdet_bevmae.datasets.scene_split import SplitError, check_parts, parse_part, points_in_box, split_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -266,8 +267,7 @@ def test_the_probe_reads_the_parts(tmp_path):
 
 
 def test_help():
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "split_scene.py"), "--help"], capture_output=True,
-                          text=True)
+    proc = run_python(REPO / "tools" / "split_scene.py", ["--help"])
     assert proc.returncode == 0 and "--part NAME=FIRST-LAST" in proc.stdout
 
 

@@ -3,11 +3,11 @@ import os
 import re
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 
+from conftest import run_python
 from pcdet_bevmae.version import version_requested
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,15 +17,14 @@ VERSION = re.search(r'^__version__ = "([^"]+)"$', (REPO / "pcdet_bevmae" / "vers
 
 
 def run(*cmd):
+    """`python *cmd` in a process of its own, from the project root."""
     return subprocess.run([sys.executable, *map(str, cmd)], capture_output=True, text=True, cwd=REPO, timeout=300,
                           env=dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1"))
 
 
-@pytest.fixture(scope="module")
-def versions():
-    """{tool: completed process} of `python tools/<tool> --version`, the tools started side by side."""
-    with ThreadPoolExecutor(4) as pool:
-        return dict(zip(TOOLS, pool.map(lambda tool: run(REPO / "tools" / tool, "--version"), TOOLS)))
+def run_tool(tool, *argv):
+    """`python tools/<tool> *argv` from the project root, in this process."""
+    return run_python(REPO / "tools" / tool, argv, cwd=REPO)
 
 
 def test_every_tool_is_covered():
@@ -33,8 +32,8 @@ def test_every_tool_is_covered():
 
 
 @pytest.mark.parametrize("tool", TOOLS)
-def test_version_flag(tool, versions):
-    proc = versions[tool]
+def test_version_flag(tool):
+    proc = run_tool(tool, "--version")
     assert (proc.returncode, proc.stdout) == (0, f"pcdet_bevmae {VERSION}\n"), proc.stderr[-2000:]
 
 
@@ -44,7 +43,7 @@ def test_setup_py_reads_the_same_version():
 
 
 def test_split_scene_version_with_a_value_is_still_the_nuscenes_version():
-    proc = run(REPO / "tools" / "split_scene.py", "--version", "v1.0-bogus")
+    proc = run_tool("split_scene.py", "--version", "v1.0-bogus")
     assert proc.returncode == 2 and "argument --version: invalid choice: 'v1.0-bogus'" in proc.stderr
 
 

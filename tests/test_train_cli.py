@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import pcdet_bevmae
-from pcdet_bevmae.demo import write_waymo_processed
+from conftest import train_in_process
 from processes import kill_at_first_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
@@ -17,26 +17,29 @@ CFG = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
 TINY = ["DATA_CONFIG.POINT_CLOUD_RANGE", "[-12.8,-12.8,-2,12.8,12.8,4]"]
 
 
-@pytest.fixture(scope="module")
-def waymo_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("waymo")
-    write_waymo_processed(root, num_sequences=2, frames_per_sequence=4, seed=3, with_annos=False,
-                          num_beams=16, azimuth_steps=512, progress=False)
-    return root
+def train_args(out_dir, data_root, *extra, epochs=2, extra_set=()):
+    return ["--cfg_file", str(CFG), "--workers", "0", "--epochs", str(epochs), "--output_dir", str(out_dir),
+            "--no_progress", *extra, "--set", "DATA_CONFIG.DATA_PATH", str(data_root), *TINY, *extra_set]
 
 
 def train_cmd(out_dir, data_root, *extra, epochs=2, launcher=None, extra_set=()):
     cmd = [sys.executable, str(REPO / "tools" / "train.py")] if launcher is None else launcher
-    cmd += ["--cfg_file", str(CFG), "--workers", "0", "--epochs", str(epochs), "--output_dir", str(out_dir),
-            "--no_progress", *extra, "--set", "DATA_CONFIG.DATA_PATH", str(data_root), *TINY, *extra_set]
-    return cmd
+    return cmd + train_args(out_dir, data_root, *extra, epochs=epochs, extra_set=extra_set)
 
 
 def run(cmd, **kwargs):
+    """The command in a process of its own; its stdout and stderr."""
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, **kwargs)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return proc.stdout + proc.stderr
+
+
+def train(args, cwd=None):
+    """tools/train.py with `args`, in this process; its stdout and stderr."""
+    finished = train_in_process(args, cwd=cwd)
+    assert finished.returncode == 0, finished.output[-6000:]
+    return finished.output
 
 
 def load(path):
@@ -45,7 +48,7 @@ def load(path):
 
 def test_training_writes_openpcdet_checkpoints_and_resumes(tmp_path, waymo_root):
     out = tmp_path / "run"
-    log = run(train_cmd(out, waymo_root, "--max_ckpt_save_num", "2", epochs=3))
+    log = train(train_args(out, waymo_root, "--max_ckpt_save_num", "2", epochs=3))
     assert "loss at start" in log
     ckpts = sorted(p.name for p in (out / "ckpt").glob("*.pth"))
     assert ckpts == ["checkpoint_epoch_2.pth", "checkpoint_epoch_3.pth"]  # at most 2 kept
@@ -66,7 +69,7 @@ def test_training_writes_openpcdet_checkpoints_and_resumes(tmp_path, waymo_root)
     assert list((out / "tensorboard").iterdir()) and list(out.glob("train_*.log"))
 
     # The same command with more epochs resumes from the newest checkpoint.
-    log = run(train_cmd(out, waymo_root, epochs=4))
+    log = train(train_args(out, waymo_root, epochs=4))
     assert re.search(r"resumed from .*checkpoint_epoch_3\.pth \(epoch 3", log)
     assert load(out / "ckpt" / "checkpoint_epoch_4.pth")["it"] == state["it"] * 4 // 3
 
@@ -78,8 +81,8 @@ def test_bev_pictures_in_tensorboard_every_interval(tmp_path, waymo_root):
     from pcdet_bevmae.viz.training_picture import TB_TAG
 
     out = tmp_path / "run"
-    run(train_cmd(out, waymo_root, "--batch_size", "1", epochs=1,
-                  extra_set=["OPTIMIZATION.BEV_PICTURE_INTERVAL", "2"]))
+    train(train_args(out, waymo_root, "--batch_size", "1", epochs=1,
+                     extra_set=["OPTIMIZATION.BEV_PICTURE_INTERVAL", "2"]))
     iterations = load(out / "ckpt" / "checkpoint_epoch_1.pth")["it"]
     assert iterations >= 4
     got = [(step, tag, image.width) for step, tag, image in image_events(out / "tensorboard")]
@@ -88,10 +91,10 @@ def test_bev_pictures_in_tensorboard_every_interval(tmp_path, waymo_root):
 
 def test_truncated_newest_checkpoint_is_skipped(tmp_path, waymo_root):
     out = tmp_path / "run"
-    run(train_cmd(out, waymo_root, epochs=2))
+    train(train_args(out, waymo_root, epochs=2))
     newest = out / "ckpt" / "checkpoint_epoch_2.pth"
     newest.write_bytes(newest.read_bytes()[: newest.stat().st_size // 2])
-    log = run(train_cmd(out, waymo_root, epochs=2))
+    log = train(train_args(out, waymo_root, epochs=2))
     assert "checkpoint_epoch_2.pth" in log and re.search(r"resumed from .*checkpoint_epoch_1\.pth", log)
     assert load(newest)["epoch"] == 2  # rewritten whole
 
@@ -131,9 +134,9 @@ def test_two_rank_gloo_matches_one_process(tmp_path, waymo_root):
     dist_log = run(train_cmd(tmp_path / "ddp", waymo_root, "--launcher", "pytorch", "--sync_bn", *common,
                              launcher=torchrun + [str(REPO / "tools" / "train.py")], epochs=1, extra_set=sgd))
     assert "largest parameter difference between the 2 ranks: 0" in dist_log
-    run(train_cmd(tmp_path / "single", waymo_root, *common, epochs=1, extra_set=sgd))
-    run(train_cmd(tmp_path / "init", waymo_root, *common, epochs=1,
-                  extra_set=["OPTIMIZATION.OPTIMIZER", "sgd", "OPTIMIZATION.LR", "0.0"]))
+    train(train_args(tmp_path / "single", waymo_root, *common, epochs=1, extra_set=sgd))
+    train(train_args(tmp_path / "init", waymo_root, *common, epochs=1,
+                     extra_set=["OPTIMIZATION.OPTIMIZER", "sgd", "OPTIMIZATION.LR", "0.0"]))
 
     ddp, single, init = (_params(tmp_path / name / "ckpt" / "checkpoint_epoch_1.pth")
                          for name in ("ddp", "single", "init"))
@@ -165,8 +168,8 @@ def test_outputs_land_under_the_project_roots_output_from_any_cwd(tmp_path, waym
     (project / "tools").mkdir()
     shutil.copytree(REPO / "cfgs" / "dataset_configs", project / "cfgs" / "dataset_configs")
     shutil.copy(CFG, project / "cfgs" / "demo" / "mine.yaml")
-    cmd = [sys.executable, str(REPO / "tools" / "train.py"), "--cfg_file", "../cfgs/demo/mine.yaml", "--workers", "0",
-           "--epochs", "1", "--no_progress", "--extra_tag", "t", "--set", "DATA_CONFIG.DATA_PATH", str(waymo_root), *TINY]
-    run(cmd, cwd=project / "tools")
+    args = ["--cfg_file", "../cfgs/demo/mine.yaml", "--workers", "0", "--epochs", "1", "--no_progress", "--extra_tag",
+            "t", "--set", "DATA_CONFIG.DATA_PATH", str(waymo_root), *TINY]
+    train(args, cwd=project / "tools")
     assert (project / "output" / "demo" / "mine" / "t" / "ckpt" / "checkpoint_epoch_1.pth").is_file()
     assert not (project / "tools" / "output").exists()

@@ -3,7 +3,6 @@ against hand-made frames and against the raw points of frames through the real p
 
 Geometry: the conftest's tiny range (0..6.4 m, 0.1 x 0.1 x 0.15 m voxels, z in [-2, 4]; 8 x 8 cells of 0.8 m).
 """
-import subprocess
 import sys
 
 import numpy as np
@@ -12,7 +11,7 @@ import yaml
 from matplotlib.colors import to_rgb
 from matplotlib.image import imread
 
-from conftest import REPO, make_tiny_cfg
+from conftest import REPO, make_tiny_cfg, run_python
 from pcdet_bevmae.config import to_plain
 from pcdet_bevmae.datasets.dataset import collate_batch
 from pcdet_bevmae.schema import validate_config
@@ -242,9 +241,9 @@ def test_visualize_cli_writes_a_png(variant, tmp_path, one_thread):
     save_checkpoint(checkpoint_state(build_model(cfg, ListDataset(cfg, [scan], training=False))),
                     tmp_path / "ckpt.pth")
     out = tmp_path / "bev.png"
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "visualize.py"), "--ckpt", str(tmp_path / "ckpt.pth"),
-                           "--cfg_file", str(cfg_file), "--frame", str(tmp_path / "frame.npy"), "--out", str(out),
-                           "--inches", "5", "--dpi", "60"], capture_output=True, text=True, cwd=tmp_path)
+    proc = run_python(REPO / "tools" / "visualize.py", ["--ckpt", tmp_path / "ckpt.pth", "--cfg_file", cfg_file,
+                                                        "--frame", tmp_path / "frame.npy", "--out", out,
+                                                        "--inches", "5", "--dpi", "60"], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     pixels = imread(out)[..., :3]
     assert pixels.shape == (420, 300, 3)        # 5 x 60 px wide; the side view below makes it 1.4 x as tall
@@ -259,6 +258,6 @@ def test_visualize_cli_writes_a_png(variant, tmp_path, one_thread):
 
 
 def test_visualize_cli_refuses_a_bad_size(tmp_path):
-    proc = subprocess.run([sys.executable, str(REPO / "tools" / "visualize.py"), "--ckpt", "x", "--cfg_file", "y",
-                           "--frame", "z", "--dpi", "0"], capture_output=True, text=True, cwd=tmp_path)
+    proc = run_python(REPO / "tools" / "visualize.py", ["--ckpt", "x", "--cfg_file", "y", "--frame", "z", "--dpi", "0"],
+                      cwd=tmp_path)
     assert proc.returncode == 2 and "--dpi 0" in proc.stderr

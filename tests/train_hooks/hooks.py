@@ -7,7 +7,8 @@
 - `BEVMAE_TEST_KILL="RANK:ITER"`: that rank kills itself with SIGKILL in its forward call ITER (0-based, of this
   process), in the first attempt of a torchrun job only (TORCHELASTIC_RESTART_COUNT 0 or unset).
 
-`env(...)` gives the environment a subprocess needs for them.
+`env(...)` gives the environment a subprocess needs for them; `record_masks_here` records the masks of a run in
+this process.
 """
 import importlib.abc
 import json
@@ -32,6 +33,14 @@ def env(base=None, nan_loss=None, record_masks=None, kill=None):
     if kill:
         out[KILL] = kill
     return out
+
+
+def record_masks_here(monkeypatch, record_masks):
+    """BEVMAE_TEST_RECORD_MASKS for tools/train.py run in this process, until the test ends."""
+    from pcdet_bevmae.engine import trainer
+
+    monkeypatch.setenv(RECORD_MASKS, str(record_masks))
+    monkeypatch.setattr(trainer, "load_data_to_device", _recording(trainer.load_data_to_device))
 
 
 def _rank():
