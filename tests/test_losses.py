@@ -132,3 +132,14 @@ def test_bevmae_loss_is_weighted_sum():
     assert tb["loss_coord"] == pytest.approx(chamfer, rel=1e-10)
     assert tb["loss_density"] == pytest.approx(smooth, rel=1e-10)
     assert tb["num_masked_cells"] == 3 and tb["num_target_points"] == len(gt)
+
+
+def test_parameters_zero_is_zero_and_reaches_every_parameter():
+    from pcdet_bevmae.models.losses import parameters_zero
+
+    module = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4), torch.nn.Linear(4, 1, bias=False))
+    zero = parameters_zero(module)
+    zero.backward()
+    assert zero.item() == 0.0
+    grads = [p.grad for p in module.parameters()]
+    assert len(grads) == 5 and all(g is not None and bool((g == 0).all()) for g in grads)

@@ -785,3 +785,28 @@ def test_probe_needs_every_backbone_weight_and_converts_in_memory(tmp_path, no_t
     with pytest.raises(probe_features.ProbeError, match="0 encoder weights missing and 1 of another shape") as err:
         probe_features.load_probe_encoder(HandDetector(), wrong)
     assert "  map_to_bev_module.weight: model (2, 3), checkpoint (2, 4)" in str(err.value)
+
+
+def test_detector_config_bases_resolve_from_the_base_folder_and_the_cwd_stays(det_tree, tmp_path, monkeypatch):
+    from pcdet_bevmae.transfer import load_detector_config
+
+    moved = tmp_path / "elsewhere" / "my_centerpoint.yaml"
+    moved.parent.mkdir()
+    moved.write_text(det_tree["centerpoint"].read_text())
+    decoy = tmp_path / "cwd" / "cfgs" / "dataset_configs" / "waymo_dataset.yaml"
+    decoy.parent.mkdir(parents=True)
+    decoy.write_text(yaml.safe_dump({"DATASET": "Decoy", "POINT_CLOUD_RANGE": [0, 0, 0, 1, 1, 1]}))
+    monkeypatch.chdir(tmp_path / "cwd")
+    cfg = load_detector_config(moved, base_dir=det_tree["tools"])
+    assert Path.cwd() == tmp_path / "cwd"
+    monkeypatch.chdir(det_tree["tools"])      # OpenPCDet's train.py runs from its tools/ folder
+    assert cfg == cfg_from_yaml_file(moved) and cfg.DATA_CONFIG.DATASET == "X"
+
+
+def test_the_feature_list_flags_parse_as_columns_do():
+    from pcdet_bevmae.schema import parse_columns
+    from pcdet_bevmae.transfer import parse_feature_list
+
+    for text in ("x,y,z,intensity", " x, y ,z , intensity,", "[x, y, z, 'intensity']"):
+        assert parse_feature_list(text) == parse_columns(text) == ["x", "y", "z", "intensity"]
+    assert parse_feature_list("intensity") == ["intensity"]      # a subset (--keep_features) needs no x, y, z

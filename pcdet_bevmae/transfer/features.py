@@ -1,4 +1,5 @@
 """Detector configs as OpenPCDet reads them, and the names of a checkpoint's input features."""
+import copy
 from pathlib import Path
 
 from easydict import EasyDict
@@ -24,6 +25,16 @@ def _bases_under(node, cfg_file, base):
     return node
 
 
+def _restore_bases(cfg, written):
+    """The `_BASE_CONFIG_` values of the merged `cfg` set back to those the file `written` gives (in place)."""
+    for key, value in written.items():
+        if key == "_BASE_CONFIG_":
+            cfg[key] = value
+        elif isinstance(value, dict):
+            _restore_bases(cfg[key], value)
+    return cfg
+
+
 def load_detector_config(cfg_file, base_dir=None):
     """A detector config as OpenPCDet reads it: `_BASE_CONFIG_` paths relative to its tools/ folder.
 
@@ -35,7 +46,9 @@ def load_detector_config(cfg_file, base_dir=None):
     try:
         if not cfg_file.is_file():
             return cfg_from_yaml_file(cfg_file)   # its error names the file
-        return merge_new_config(EasyDict(), _bases_under(_load_yaml(cfg_file), cfg_file, base), source_file=cfg_file)
+        written = _load_yaml(cfg_file)
+        based = _bases_under(copy.deepcopy(written), cfg_file, base)
+        return _restore_bases(merge_new_config(EasyDict(), based, source_file=cfg_file), written)
     except ConfigError as err:
         raise TransferError(f"{err} (base folder for _BASE_CONFIG_: {base}; pass --base_dir "
                             "OpenPCDet/tools for a stock OpenPCDet config kept elsewhere)") from None
