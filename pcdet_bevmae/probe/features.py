@@ -28,9 +28,10 @@ import torch
 from ..config import to_plain
 from ..datasets.dataset import collate_batch
 from ..datasets.io import file_sha256
-from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS, NUSCENES_DEFAULTS
+from ..defaults import MAP_TO_BEV_DEFAULTS, MASKING_STEPS
 from ..engine.trainer import load_data_to_device
 from ..processor.sample_rng import seed_global_rngs
+from ..schema import resolve
 from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
 from ..transfer.load import load_pretrained
 
@@ -123,7 +124,7 @@ def _nuscenes_dataset(data_cfg, files):
 
 
 def _nonempty_info_files(data_cfg, mode):
-    root = Path(data_cfg.DATA_PATH) / data_cfg.get("VERSION", NUSCENES_DEFAULTS["VERSION"])
+    root = Path(data_cfg.DATA_PATH) / resolve("nuscenes", data_cfg).VERSION
     found = []
     for name in data_cfg.INFO_PATH.get(mode, []):
         path = root / name
