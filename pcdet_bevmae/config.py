@@ -47,13 +47,14 @@ def project_root(cfg_file=None):
     return folder.parent if folder is not None else Path.cwd()
 
 
-def _resolve_base(base, including_file):
+def _resolve_base(base, including_file, base_dir=None):
     base = Path(base)
+    last = Path(base_dir) if base_dir is not None else Path.cwd()
     if base.is_absolute():
         candidates = [base]
     else:
-        here = Path(including_file).resolve().parent if including_file else Path.cwd()
-        candidates = [here / base] + [parent / base for parent in here.parents] + [Path.cwd() / base]
+        here = Path(including_file).resolve().parent if including_file else last
+        candidates = [here / base] + [parent / base for parent in here.parents] + [last / base]
     for candidate in candidates:
         if candidate.is_file():
             return candidate
@@ -81,11 +82,13 @@ def _load_yaml(path):
     return content
 
 
-def merge_new_config(config, new_config, source_file=None):
+def merge_new_config(config, new_config, source_file=None, base_dir=None):
+    """`new_config` merged into `config`; `base_dir`: the folder tried last for a relative `_BASE_CONFIG_`
+    (default: the working directory, where OpenPCDet looks)."""
     if "_BASE_CONFIG_" in new_config:
-        base_path = _resolve_base(new_config["_BASE_CONFIG_"], source_file)
+        base_path = _resolve_base(new_config["_BASE_CONFIG_"], source_file, base_dir)
         base = EasyDict()
-        merge_new_config(base, _load_yaml(base_path), source_file=base_path)
+        merge_new_config(base, _load_yaml(base_path), source_file=base_path, base_dir=base_dir)
         config.update(base)
 
     for key, val in new_config.items():
@@ -94,16 +97,16 @@ def merge_new_config(config, new_config, source_file=None):
             continue
         if key not in config or not isinstance(config[key], dict):
             config[key] = EasyDict()
-        merge_new_config(config[key], val, source_file=source_file)
+        merge_new_config(config[key], val, source_file=source_file, base_dir=base_dir)
     return config
 
 
-def cfg_from_yaml_file(cfg_file, config=None):
+def cfg_from_yaml_file(cfg_file, config=None, base_dir=None):
     config = EasyDict() if config is None else config
     cfg_file = Path(cfg_file)
     if not cfg_file.is_file():
         raise ConfigError(f"config file {cfg_file} does not exist")
-    merge_new_config(config, _load_yaml(cfg_file), source_file=cfg_file)
+    merge_new_config(config, _load_yaml(cfg_file), source_file=cfg_file, base_dir=base_dir)
     return config
 
 

@@ -804,9 +804,8 @@ def test_detector_config_bases_resolve_from_the_base_folder_and_the_cwd_stays(de
 
 
 def test_the_feature_list_flags_parse_as_columns_do():
-    from pcdet_bevmae.schema import parse_columns
-    from pcdet_bevmae.transfer import parse_feature_list
+    from pcdet_bevmae.schema import parse_columns, parse_names
 
     for text in ("x,y,z,intensity", " x, y ,z , intensity,", "[x, y, z, 'intensity']"):
-        assert parse_feature_list(text) == parse_columns(text) == ["x", "y", "z", "intensity"]
-    assert parse_feature_list("intensity") == ["intensity"]      # a subset (--keep_features) needs no x, y, z
+        assert parse_names(text) == parse_columns(text) == ["x", "y", "z", "intensity"]
+    assert parse_names("intensity") == ["intensity"]      # a subset (--keep_features) needs no x, y, z

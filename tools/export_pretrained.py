@@ -31,7 +31,8 @@ except ImportError:  # run from a checkout without `pip install -e .`
 from pcdet_bevmae.version import add_version_flag  # noqa: E402
 
 from pcdet_bevmae.checkpoints.files import CheckpointError
-from pcdet_bevmae.transfer import TransferError, export_backbone, parse_feature_list
+from pcdet_bevmae.schema import parse_names
+from pcdet_bevmae.transfer import TransferError, export_backbone
 
 
 def parse_args(argv=None):
@@ -53,8 +54,8 @@ def main(argv=None):
     args = parse_args(argv)
     try:
         export_backbone(args.ckpt, args.out,
-                        keep_features=parse_feature_list(args.keep_features) if args.keep_features else None,
-                        feature_list=parse_feature_list(args.feature_list) if args.feature_list else None,
+                        keep_features=parse_names(args.keep_features) if args.keep_features else None,
+                        feature_list=parse_names(args.feature_list) if args.feature_list else None,
                         pretrain_cfg=args.pretrain_cfg, zero_new_features=args.zero_new_features)
     except (TransferError, CheckpointError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)

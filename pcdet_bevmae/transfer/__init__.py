@@ -22,8 +22,7 @@ from .encoder import (BEV_ENCODER_PREFIXES, ENCODER_PREFIXES, FIRST_LAYER_KEY, X
                       TransferError, describe_encoder, encoder_prefixes_of, first_layer_hint, format_encoder,
                       input_channel_order, mismatch_hints)
 from .export import export_backbone
-from .features import (GUESS_NOTE, find_pretrain_features, guess_features, load_detector_config, parse_feature_list,
-                       stored_features)
+from .features import GUESS_NOTE, find_pretrain_features, guess_features, load_detector_config, stored_features
 from .load import POLICIES, LoadReport, load_pretrained
 
 __all__ = [
@@ -31,7 +30,7 @@ __all__ = [
     "SPCONV1_TO_NATIVE", "XYZ", "apply_plan", "build_encoder", "check_transfer", "convert_spconv1",
     "describe_encoder", "encoder_prefixes_of", "EncoderStub", "export_backbone", "find_pretrain_features",
     "first_layer_hint", "format_encoder", "guess_features", "input_channel_order", "KeyPlan",
-    "load_detector_config", "load_pretrained", "LoadReport", "mismatch_hints", "parse_feature_list",
+    "load_detector_config", "load_pretrained", "LoadReport", "mismatch_hints",
     "plan_transfer", "PretrainedLoadError", "project_registries", "spconv_weight_keys", "stored_features",
     "TransferError", "TransferPlan",
 ]

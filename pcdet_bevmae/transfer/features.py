@@ -1,38 +1,10 @@
 """Detector configs as OpenPCDet reads them, and the names of a checkpoint's input features."""
-import copy
 from pathlib import Path
 
-from easydict import EasyDict
-
-from ..config import ConfigError, _load_yaml, cfg_from_yaml_file, merge_new_config, project_root
+from ..config import ConfigError, cfg_from_yaml_file, project_root
 from ..checkpoints.provenance import config_features
 from ..schema import apply_columns
-from ..schema import parse_names as parse_feature_list  # noqa: F401 (the tools' --feature_list parser)
 from .encoder import TransferError, describe_encoder
-
-
-def _bases_under(node, cfg_file, base):
-    """`node` (a config mapping as written, changed in place) with each relative `_BASE_CONFIG_` that neither the
-    config's folder nor a folder above it holds made absolute under `base`, where OpenPCDet run from `base` finds
-    it."""
-    for key, value in node.items():
-        if key == "_BASE_CONFIG_" and not Path(value).is_absolute():
-            folders = [cfg_file.parent, *cfg_file.parent.parents]
-            if not any((folder / value).is_file() for folder in folders) and (base / value).is_file():
-                node[key] = str((base / value).resolve())
-        elif isinstance(value, dict):
-            _bases_under(value, cfg_file, base)
-    return node
-
-
-def _restore_bases(cfg, written):
-    """The `_BASE_CONFIG_` values of the merged `cfg` set back to those the file `written` gives (in place)."""
-    for key, value in written.items():
-        if key == "_BASE_CONFIG_":
-            cfg[key] = value
-        elif isinstance(value, dict):
-            _restore_bases(cfg[key], value)
-    return cfg
 
 
 def load_detector_config(cfg_file, base_dir=None):
@@ -44,11 +16,7 @@ def load_detector_config(cfg_file, base_dir=None):
     cfg_file = Path(cfg_file).resolve()
     base = Path(base_dir) if base_dir is not None else project_root(cfg_file)
     try:
-        if not cfg_file.is_file():
-            return cfg_from_yaml_file(cfg_file)   # its error names the file
-        written = _load_yaml(cfg_file)
-        based = _bases_under(copy.deepcopy(written), cfg_file, base)
-        return _restore_bases(merge_new_config(EasyDict(), based, source_file=cfg_file), written)
+        return cfg_from_yaml_file(cfg_file, base_dir=base)
     except ConfigError as err:
         raise TransferError(f"{err} (base folder for _BASE_CONFIG_: {base}; pass --base_dir "
                             "OpenPCDet/tools for a stock OpenPCDet config kept elsewhere)") from None
