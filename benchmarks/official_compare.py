@@ -346,7 +346,7 @@ def child_encoder(args, frames, device):
     from pcdet_bevmae.datasets import collate_batch
     from pcdet_bevmae.engine.trainer import load_data_to_device
     from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key
-    from pcdet_bevmae.schema import MASKING_STEPS
+    from pcdet_bevmae.defaults import MASKING_STEPS
     from bench_common import run_processor_steps, step_names
     cfg, dataset, model, build_optimizer = our_model(args, device)
     processor = dataset.data_processor

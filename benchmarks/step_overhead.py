@@ -34,7 +34,8 @@ from pcdet_bevmae.engine.trainer import load_data_to_device  # noqa: E402
 from pcdet_bevmae.models import build_network  # noqa: E402
 from pcdet_bevmae.processor.bev_masking import MASK_OUTPUT_KEYS  # noqa: E402
 from pcdet_bevmae.processor.sample_rng import RNG_KEY, make_rng_key  # noqa: E402
-from pcdet_bevmae.schema import MASKING_STEPS, load_config, validate_config  # noqa: E402
+from pcdet_bevmae.defaults import MASKING_STEPS  # noqa: E402
+from pcdet_bevmae.schema import load_config, validate_config  # noqa: E402
 
 
 def parse_args():

@@ -10,16 +10,15 @@ import copy
 from easydict import EasyDict
 
 from ..config import ConfigError, cfg_from_list, cfg_from_yaml_file
-from ..defaults import (AMP_DEFAULTS, AMP_DTYPE_NAMES, COLUMNS_DATASETS, COORD_TARGETS, DATA_DEFAULTS,  # noqa: F401
-                        DECODER_DEFAULTS, DECODER_KEYS, DECODER_TYPES, DENSITY_TARGETS, DETECTOR_DEFAULTS,
-                        ENCODER_STRIDES, FOLDER_DEFAULTS, KITTI_DEFAULTS, LOSS_DEFAULTS, MAP_TO_BEV_DEFAULTS,
-                        MASKING_DEFAULTS, MASKING_KEYS, MASKING_STEPS, NUSCENES_DEFAULTS, PICTURE_DEFAULTS,
-                        SOURCE_DEFAULTS, TRANSFORMER_DEFAULTS, VFE_DEFAULTS, VFE_KEYS, VFE_NAMES,
-                        VOXEL_DECODER_DEFAULTS, VOXEL_MASKING_DEFAULTS, VOXEL_MASKING_KEYS)
-from .data import (apply_columns, check_data_keys, check_detector_keys, check_encoding, check_kitti_keys,  # noqa: F401
-                   check_point_features, check_source_keys, parse_columns, parse_names, validate_data_config)
+from ..defaults import (DATA_DEFAULTS, DETECTOR_DEFAULTS, ENCODER_STRIDES, FOLDER_DEFAULTS, KITTI_DEFAULTS,
+                        MAP_TO_BEV_DEFAULTS, MASKING_STEPS, NUSCENES_DEFAULTS, SOURCE_DEFAULTS)
+from .data import (apply_columns, check_data_keys, check_detector_keys, check_encoding, check_kitti_keys,
+                   check_source_keys, parse_columns, parse_names, validate_data_config)
 from .model import (_PREFIX, check_amp, check_bev_decoder, check_bev_picture, check_encoder, check_loss,
                     check_masking_step, check_vfe, check_voxel_decoder, check_voxel_masking_step)
+
+__all__ = ["apply_columns", "load_config", "load_config_or_exit", "parse_columns", "parse_names", "resolve",
+           "validate_config", "validate_data_config"]
 
 # Parts resolved whole: the check completes (in place) a copy of the section.
 _SECTION_PARTS = {"bev_mae_masking": check_masking_step, "voxel_mae_masking": check_voxel_masking_step,
