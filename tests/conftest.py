@@ -256,17 +256,18 @@ def waymo_root(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def demo_scans(tmp_path_factory):
-    """demo_scans(num_frames) -> a folder of that many demo .bin scans (seed 5, 16 beams x 512 steps)."""
+    """demo_scans(num_frames, num_beams=16, azimuth_steps=512) -> a folder of that many demo .bin scans (seed 5)."""
     from pcdet_bevmae.demo import write_folder
 
     folders = {}
 
-    def folder(num_frames):
-        if num_frames not in folders:
-            folders[num_frames] = tmp_path_factory.mktemp(f"scans_{num_frames}")
-            write_folder(folders[num_frames], num_frames=num_frames, seed=5, fmt="bin", num_beams=16,
-                         azimuth_steps=512, progress=False)
-        return folders[num_frames]
+    def folder(num_frames, num_beams=16, azimuth_steps=512):
+        key = (num_frames, num_beams, azimuth_steps)
+        if key not in folders:
+            folders[key] = tmp_path_factory.mktemp("scans_{}_{}x{}".format(*key))
+            write_folder(folders[key], num_frames=num_frames, seed=5, fmt="bin", num_beams=num_beams,
+                         azimuth_steps=azimuth_steps, progress=False)
+        return folders[key]
     return folder
 
 

@@ -28,8 +28,11 @@ from test_models import ListDataset, batch_of, build_model, random_scans
 
 spconv_cpu.apply()  # the encoder's first layer also runs alone, outside the encoder's forward
 
-# |autocast loss - fp32 loss| / fp32 loss on one batch, same weights. Measured on these tiny scans (5 variants,
-# 2 seeds): at most 1.3e-3 for fp16 and 6.0e-4 for bf16; the bound is 1 %.
+# spconv's fp16 kernels run ~100x slower than fp32 on the CPU, their time growing with the sites: scans of 10
+# occupied cells of 20 points.
+SCANS = {"k": 10, "per_cell": 20}
+# |autocast loss - fp32 loss| / fp32 loss on one batch, same weights. Measured on these scans (5 variants, seeds 3
+# and 4): at most 6.3e-4 for fp16 and 1.2e-3 for bf16; the bound is 1 %.
 LOSS_RTOL = 0.01
 STEPS = 10         # at most; a variant stops after two optimizer steps
 VARIANTS = {
@@ -103,7 +106,7 @@ def _variant_cfg(variant):
 @pytest.mark.parametrize("variant", [*VARIANTS, "voxel_mae"])
 def test_training_steps_under_cpu_autocast(variant, dtype, tmp_path, one_thread):
     cfg = _variant_cfg(variant)
-    dataset = ListDataset(cfg, random_scans(4, seed=3))
+    dataset = ListDataset(cfg, random_scans(4, seed=3, **SCANS))
     model = build_model(cfg, dataset)
     keep_input_layer_fp32(model.backbone_3d)
     model.train()
@@ -158,7 +161,7 @@ def test_sparse_decoder_equals_dense_under_autocast(one_thread):
     fp16 autocast the SPARSE loss stays within fp16 rounding of the dense one."""
     cfg = make_tiny_cfg()
     cfg.MODEL.DECODER.SPARSE = False
-    dataset = ListDataset(cfg, random_scans(2, seed=4))
+    dataset = ListDataset(cfg, random_scans(2, seed=4, **SCANS))
     dense = build_model(cfg, dataset)
     cfg_sparse = make_tiny_cfg()
     cfg_sparse.MODEL.DECODER.SPARSE = True
@@ -196,7 +199,8 @@ def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path, demo_scans):
     from test_faults import folder_args, train
 
     out = tmp_path / "run"
-    log = train(folder_args(out, demo_scans(4), "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
+    scans = demo_scans(4, num_beams=8, azimuth_steps=256)   # small scans: fp16 is slow on the CPU (see SCANS)
+    log = train(folder_args(out, scans, "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
     if expect is None:
         assert log.count("--use_amp: training in fp32: this CPU") == 1 and "AMP on cpu" not in log
     else:

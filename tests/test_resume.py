@@ -73,15 +73,16 @@ def test_resume_after_kill_equals_an_uninterrupted_run(workers, tmp_path, waymo_
 def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):
     """fp16 AMP on the CPU (CUDA's path: autocast + GradScaler). The epoch-1 checkpoint holds the scaler's
     state; set to a scale and growth count the run cannot reach by itself, the resumed epoch continues from
-    them: after its steps without overflow the count has grown by their number and the scale is unchanged."""
+    them: after its steps without overflow the count has grown by their number and the scale is unchanged.
+    spconv's fp16 kernels are ~100x slower than fp32 on the CPU: every fourth frame, one step an epoch."""
     out = tmp_path / "run"
     amp = ("--use_amp", "--batch_size", str(BATCH))
-    sets = ["OPTIMIZATION.AMP_DTYPE", "float16"]
+    sets = ["OPTIMIZATION.AMP_DTYPE", "float16", "DATA_CONFIG.SAMPLED_INTERVAL.train", "4"]
     train(train_args(out, waymo_root, *amp, epochs=1, extra_set=sets))
     path = out / "ckpt" / "checkpoint_epoch_1.pth"
     state = load(path)
     steps = state["it"]
-    assert set(state["scaler_state"]) >= {"scale", "_growth_tracker"}
+    assert steps == 1 and set(state["scaler_state"]) >= {"scale", "_growth_tracker"}
     assert state["scaler_state"]["scale"] <= 2.0 ** 16
     state["scaler_state"].update(scale=4.0, _growth_tracker=100)
     torch.save(state, path)
