@@ -11,7 +11,7 @@ MAX_FUNCTION_LINES = 60
 OPENPCDET_MODULE = "pcdet_bevmae.openpcdet.bridge"
 # The package's sub-packages and top-level modules, from the ground up: each may import only those before it.
 # The package's own __init__ (registration on import) stands above them all.
-LAYERS = ("version", "defaults", "geometry", "config", "schema", "backends", "processor", "datasets",
+LAYERS = ("version", "records", "defaults", "geometry", "config", "schema", "backends", "processor", "datasets",
           "checkpoints", "models", "viz", "transfer", "openpcdet", "engine", "probe", "demo")
 
 

@@ -14,9 +14,9 @@ from easydict import EasyDict
 
 from pcdet_bevmae.datasets.waymo_convert import (convert_sequence, frame_points, message_classes, parse_frame,
                                                  read_records, write_records)
-from pcdet_bevmae.datasets.waymo_convert.crc32c import _crc32c_python, crc32c, masked_crc32c
+from pcdet_bevmae.records.crc32c import _crc32c_python, crc32c, masked_crc32c
 from pcdet_bevmae.datasets.waymo_convert.range_image import parse_matrix_float, rotation_from_euler
-from pcdet_bevmae.datasets.waymo_convert.tfrecord import TFRecordError
+from pcdet_bevmae.records.tfrecord import TFRecordError
 
 REPO = Path(__file__).resolve().parents[1]
 TAG = "waymo_processed_data_v0_5_0"

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets.waymo_convert.tfrecord import read_records
-from ..datasets.waymo_convert.wire import WireError, fields as _fields
+from ..records.tfrecord import read_records
+from ..records.wire import WireError, fields as _fields
 
 
 class EventFileError(ValueError):

@@ -17,7 +17,7 @@ import numpy as np
 from .messages import LABEL_TYPE_NAMES, TOP, parse_frame
 from .range_image import (RangeImageError, decode_range_image, decompress_matrix, range_image_to_points,
                           row_inclinations, transform_from_proto)
-from .tfrecord import TFRecordError, read_records
+from ...records.tfrecord import TFRecordError, read_records
 
 PROCESSED_TAG = "waymo_processed_data_v0_5_0"
 NUM_CAMERAS = 5

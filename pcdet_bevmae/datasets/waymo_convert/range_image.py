@@ -17,7 +17,7 @@ import zlib
 
 import numpy as np
 
-from .wire import WireError, read_varint
+from ...records.wire import WireError, read_varint
 
 
 class RangeImageError(ValueError):
