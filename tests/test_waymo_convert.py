@@ -2,9 +2,10 @@
 image geometry (explicit and uniform beam inclinations, extrinsics, the top lidar's per-pixel pose) on frames
 written here with points whose positions are known, and the resumable, parallel conversion."""
 import importlib.util
-import os
 import pickle
 import struct
+import subprocess
+import sys
 import zlib
 from pathlib import Path
 
@@ -325,10 +326,18 @@ def test_split_option_and_builder_loads_without_the_package(tmp_path):
                       "--quiet"]) == 0
     assert (out / "ImageSets" / "val.txt").read_text() == "segment-eee.tfrecord\n"
     assert not (out / "ImageSets" / "train.txt").exists()
-    # the converter modules import nothing of the rest of the package (so they run without torch)
-    src = "".join((REPO / "pcdet_bevmae" / "datasets" / "waymo_convert" / name).read_text()
-                  for name in os.listdir(REPO / "pcdet_bevmae" / "datasets" / "waymo_convert") if name.endswith(".py"))
-    assert "from .." not in src and "import pcdet_bevmae" not in src
+    # Where torch does not import (a builder-only environment), the tool converts as well.
+    alone = tmp_path / "waymo_alone"
+    script = ("import sys; sys.modules['torch'] = None; sys.path.insert(0, sys.argv[1]); import create_infos; "
+              "code = create_infos.main(sys.argv[2:]); "
+              "assert 'pcdet_bevmae.datasets' not in sys.modules and '_bevmae.records.tfrecord' in sys.modules; "
+              "sys.exit(code)")
+    proc = subprocess.run([sys.executable, "-c", script, str(REPO / "tools"), "waymo", "--raw",
+                           str(raw / "segment-eee.tfrecord"), "--out", str(alone), "--split", "val", "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    written = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert sorted(str(p.relative_to(alone)) for p in alone.rglob("*") if p.is_file()) == written
 
 
 def test_files_no_list_or_folder_places_are_refused_before_anything_is_written(tmp_path):

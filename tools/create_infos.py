@@ -17,28 +17,28 @@ import importlib
 import importlib.util
 import json
 import sys
+import types
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 DATASETS = REPO / "pcdet_bevmae" / "datasets"
+PRIVATE = "_bevmae"  # the package's name when its files are imported without its __init__
 
 
-def _load(module, private_name):
+def _load(module):
     """pcdet_bevmae.datasets.<module>, or, where the package cannot be imported (no torch in a builder-only
-    environment), the same file loaded on its own."""
+    environment), the same module imported under PRIVATE's parent packages, whose __init__ files (which
+    import torch) are not run; its own imports inside the package (records/) load the same way."""
     try:
         return importlib.import_module(f"pcdet_bevmae.datasets.{module}")
     except ImportError:
         pass
-    path = DATASETS / module
-    is_package = path.is_dir()
-    location = path / "__init__.py" if is_package else path.with_suffix(".py")
-    spec = importlib.util.spec_from_file_location(
-        private_name, location, submodule_search_locations=[str(path)] if is_package else None)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[private_name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    for name, folder in ((PRIVATE, REPO / "pcdet_bevmae"), (f"{PRIVATE}.datasets", DATASETS)):
+        if name not in sys.modules:
+            parent = types.ModuleType(name)
+            parent.__path__ = [str(folder)]
+            sys.modules[name] = parent
+    return importlib.import_module(f"{PRIVATE}.datasets.{module}")
 
 
 def _version():
@@ -85,7 +85,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     if args.dataset == "nuscenes":
-        builder = _load("nuscenes_infos", "_bevmae_nuscenes_infos")
+        builder = _load("nuscenes_infos")
         try:
             summary = builder.build_nuscenes_infos(args.root, args.version, max_sweeps=args.max_sweeps,
                                                    with_annos=not args.no_annos, verbose=not args.quiet,
@@ -94,7 +94,7 @@ def main(argv=None):
             raise SystemExit(f"create_infos nuscenes: {err}")
         print(json.dumps(summary, indent=1))
         return 0
-    convert = _load("waymo_convert", "_bevmae_waymo_convert")
+    convert = _load("waymo_convert")
     try:
         summary = convert.convert_tfrecords(args.raw, args.out, processed_tag=args.processed_tag,
                                             workers=args.workers, split=args.split, unlisted=args.unlisted,
