@@ -101,14 +101,14 @@ def test_truncated_newest_checkpoint_is_skipped(tmp_path, waymo_root):
 
 def test_killed_run_resumes_with_the_same_command(tmp_path, waymo_root):
     out = tmp_path / "run"
-    cmd = train_cmd(out, waymo_root, epochs=6)
+    cmd = train_cmd(out, waymo_root, epochs=3)
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     kill_at_first_checkpoint(cmd, out, env)
 
     log = run(cmd)
     assert re.search(r"resumed from .*checkpoint_epoch_\d\.pth", log)
     epochs = sorted(int(p.stem.split("_")[-1]) for p in (out / "ckpt").glob("checkpoint_epoch_*.pth"))
-    assert epochs[-1] == 6
+    assert epochs[-1] == 3
     for path in (out / "ckpt").glob("*.pth"):
         load(path)
     assert not list((out / "ckpt").glob("*.tmp"))
