@@ -216,7 +216,7 @@ def run_in_process(call):
     return Finished(code, out.getvalue(), err.getvalue())
 
 
-def run_python(path, argv, cwd=None, run_name="__main__"):
+def run_python(path, argv, cwd=None):
     """`python path *argv` (or, with a dotted `path`, `python -m path *argv`) in this process, from `cwd`."""
     saved_argv, saved_path, saved_cwd = list(sys.argv), list(sys.path), os.getcwd()
 
@@ -225,9 +225,9 @@ def run_python(path, argv, cwd=None, run_name="__main__"):
             os.chdir(cwd)
         sys.argv = [str(path), *map(str, argv)]
         if str(path).endswith(".py"):
-            runpy.run_path(str(path), run_name=run_name)
+            runpy.run_path(str(path), run_name="__main__")
         else:
-            runpy.run_module(str(path), run_name=run_name, alter_sys=True)
+            runpy.run_module(str(path), run_name="__main__", alter_sys=True)
     try:
         return run_in_process(call)
     finally:
@@ -236,7 +236,7 @@ def run_python(path, argv, cwd=None, run_name="__main__"):
 
 
 def train_in_process(argv, cwd=None):
-    """`python tools/train.py *argv` in this process (no DataLoader workers, one rank)."""
+    """`python tools/train.py *argv` in this process (one rank)."""
     return run_python(REPO / "tools" / "train.py", argv, cwd=cwd)
 
 
