@@ -2,14 +2,13 @@
 tiny fake one written by the test, which exercises the harness: stubs, config alignment, CPU shim)."""
 import importlib.util
 import re
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
 
 import pytest
 import torch
 
+from conftest import run_python
 from pcdet_bevmae.demo import write_folder
 
 REPO = Path(__file__).resolve().parents[1]
@@ -28,11 +27,18 @@ def frames(tmp_path_factory):
     return folder
 
 
+@pytest.fixture
+def pinned_threads(monkeypatch, one_thread):
+    """The harness pins the thread variables of this process (its children inherit them): put back afterwards."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.setenv(var, "1")
+
+
 def run_compare(frames, *extra):
-    cmd = [sys.executable, str(SCRIPT), "--points", str(frames), "--batch_size", "2", "--steps", "1",
-           "--warmup", "0", "--rounds", "1", "--threads", "1", "--device", "cpu", *extra]
-    proc = subprocess.run(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    """The harness's parent in this process; each measured run is a process of its own, as always."""
+    proc = run_python(SCRIPT, ["--points", frames, "--batch_size", "2", "--steps", "1", "--warmup", "0", "--rounds",
+                               "1", "--threads", "1", "--device", "cpu", *extra], cwd=REPO)
+    assert proc.returncode == 0, proc.output
     lines = proc.stdout.strip().splitlines()
     rows = {m.group(1): m.groups()[1:] for m in map(ROW.match, lines) if m}
     last = LAST_LINE.match(lines[-1])
@@ -40,7 +46,7 @@ def run_compare(frames, *extra):
     return proc.stdout, rows, last.groups()
 
 
-def test_without_official_reports_ours_over_encoder(frames):
+def test_without_official_reports_ours_over_encoder(frames, pinned_threads):
     out, rows, (off_ours, ours_enc, off_enc, mem) = run_compare(frames)
     assert "git clone https://github.com/VDIGPKU/BEV-MAE" in out
     assert "| figure | median | min | max | n |" in out
@@ -151,7 +157,7 @@ FAKE_FILES = {
 }
 
 
-def test_harness_runs_a_fake_official_checkout(frames, tmp_path):
+def test_harness_runs_a_fake_official_checkout(frames, tmp_path, pinned_threads):
     src = tmp_path / "BEV-MAE"
     for rel, text in FAKE_FILES.items():
         path = src / rel
