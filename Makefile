@@ -125,9 +125,12 @@ $(VENV)/.installed-openpcdet: $(VENV)/.installed-test
 
 test: test-core test-openpcdet
 
-# Without OpenPCDet, whatever the environment says about it (OPENPCDET_SRC is test-openpcdet's).
+# Without OpenPCDet, whatever the environment says about it (OPENPCDET_SRC is test-openpcdet's). TEST_WORKERS:
+# pytest-xdist processes (auto: one per CPU), each test file in one of them (its module fixtures built once).
+TEST_WORKERS ?= auto
 test-core: $(VENV)/.installed-test
-	env -u OPENPCDET_SRC OMP_NUM_THREADS=1 $(PY) -m pytest -q --durations=15 tests --ignore-glob='tests/test_openpcdet_*.py'
+	env -u OPENPCDET_SRC OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile --durations=15 tests \
+		--ignore-glob='tests/test_openpcdet_*.py'
 
 # The tests inside OpenPCDet (tests/test_openpcdet_*.py); a skipped test fails this step.
 test-openpcdet: $(VENV)/.installed-openpcdet

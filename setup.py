@@ -32,7 +32,7 @@ setup(
         "cu121": ["spconv-cu121>=2.3"],
         "cu124": ["spconv-cu124>=2.3"],
         "cu126": ["spconv-cu126>=2.3"],
-        "test": ["pytest>=7", "shapely>=2.0"],
+        "test": ["pytest>=7", "pytest-xdist>=3", "shapely>=2.0"],
         # tools/visualize.py, the TensorBoard pictures and the probe's plots.
         "viz": ["matplotlib>=3.6"],
         # tools/create_infos.py nuscenes. The devkit pins numpy < 2: give it an environment of its own (README).
