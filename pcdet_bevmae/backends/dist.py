@@ -91,7 +91,7 @@ def flags_by_rank(flags, device):
         return [[0] if flag else [] for flag in flags]
     votes = torch.zeros(len(flags), dist.get_world_size(), dtype=torch.float32, device=device)
     votes[:, dist.get_rank()] = torch.tensor([float(bool(f)) for f in flags], device=device)
-    dist.all_reduce(votes)
+    all_reduce_sum_(votes)
     return [[rank for rank, vote in enumerate(row) if vote > 0] for row in votes.tolist()]
 
 
@@ -109,9 +109,7 @@ def sum_over_ranks(values, device):
     """Element-wise sum of a list of numbers over all ranks (the list itself without distribution)."""
     if not is_distributed():
         return list(values)
-    total = torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)
-    dist.all_reduce(total)
-    return total.tolist()
+    return all_reduce_sum_(torch.tensor([float(v) for v in values], dtype=torch.float64, device=device)).tolist()
 
 
 def gather_objects(obj):
