@@ -1,7 +1,7 @@
 """The data-side parts of the schema: the point features and COLUMNS, the masking steps' place in
 DATA_PROCESSOR, and the dataset keys with defaults in defaults.py."""
 from ..config import ConfigError
-from ..defaults import COLUMNS_DATASETS, FOLDER_DEFAULTS, MASKING_STEPS
+from ..defaults import COLUMNS_DATASETS, DATA_DEFAULTS, FOLDER_DEFAULTS, MASKING_STEPS
 from .common import _check_bool, _is_number
 from .model import check_masking_step, check_voxel_masking_step
 
@@ -115,14 +115,14 @@ def check_point_features(data_cfg, where="DATA_CONFIG"):
 
 def check_data_keys(settings, where="DATA_CONFIG"):
     """SEED, MAX_BAD_SAMPLE_FRACTION and DROP_REPEATED_SWEEPS, those `settings` gives; returns it."""
-    seed = settings.get("SEED", 0)
+    seed = settings.get("SEED", DATA_DEFAULTS["SEED"])
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"{where}.SEED = {seed!r}: a whole number >= 0, the base seed of the per-sample random "
-                          "streams (0)")
-    fraction = settings.get("MAX_BAD_SAMPLE_FRACTION", 0.0)
+                          f"streams ({DATA_DEFAULTS['SEED']})")
+    fraction = settings.get("MAX_BAD_SAMPLE_FRACTION", DATA_DEFAULTS["MAX_BAD_SAMPLE_FRACTION"])
     if not _is_number(fraction) or not 0 <= fraction <= 1:
         raise ConfigError(f"{where}.MAX_BAD_SAMPLE_FRACTION = {fraction!r}: a number in [0, 1], the share of bad "
-                          "(replaced) samples training tolerates (0.1)")
+                          f"(replaced) samples training tolerates ({DATA_DEFAULTS['MAX_BAD_SAMPLE_FRACTION']})")
     if "DROP_REPEATED_SWEEPS" in settings:
         _check_bool(f"{where}.DROP_REPEATED_SWEEPS", settings["DROP_REPEATED_SWEEPS"])
     return settings
