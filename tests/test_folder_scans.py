@@ -1,11 +1,9 @@
 """Folders of scans as users have them: any column count (DATA_CONFIG.COLUMNS), checked before anything is written.
 
-Every failure case runs tools/train.py as a user would and asserts the one line it ends with, that no traceback is
-printed and that the output folder was never created.
+Every failure case runs tools/train.py's command line (in this process) and asserts the one line it ends with, that
+no traceback is printed and that the output folder was never created.
 """
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,11 +12,11 @@ import torch
 import yaml
 from easydict import EasyDict
 
+from conftest import REPO, train_in_process
 from pcdet_bevmae.config import ConfigError, cfg_from_list, cfg_from_yaml_file
 from pcdet_bevmae.datasets.preflight import DataError, check_data, scan_channels
 from pcdet_bevmae.schema import apply_columns, parse_columns, validate_config
 
-REPO = Path(__file__).resolve().parents[1]
 WAYMO = REPO / "cfgs" / "waymo" / "bevmae_pretrain.yaml"
 DEMO = REPO / "cfgs" / "demo" / "bevmae_demo.yaml"
 SMALL_RANGE = "[-12.8,-12.8,-2,12.8,12.8,4]"
@@ -49,12 +47,10 @@ def write_scans(folder, columns, fmt="npy", count=3, start=0, n=3001):
 
 
 def train(cfg, out, data, *sets, epochs=1):
-    cmd = [sys.executable, str(REPO / "tools" / "train.py"), "--cfg_file", str(cfg), "--workers", "0", "--epochs",
-           str(epochs), "--output_dir", str(out), "--no_progress", "--batch_size", "2", "--set",
-           "DATA_CONFIG.DATASET", "FolderDataset", "DATA_CONFIG.DATA_PATH", str(data),
-           "DATA_CONFIG.SAMPLED_INTERVAL.train", "1", "DATA_CONFIG.POINT_CLOUD_RANGE", SMALL_RANGE, *sets]
-    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    return train_in_process(["--cfg_file", cfg, "--workers", "0", "--epochs", epochs, "--output_dir", out,
+                             "--no_progress", "--batch_size", "2", "--set", "DATA_CONFIG.DATASET", "FolderDataset",
+                             "DATA_CONFIG.DATA_PATH", data, "DATA_CONFIG.SAMPLED_INTERVAL.train", "1",
+                             "DATA_CONFIG.POINT_CLOUD_RANGE", SMALL_RANGE, *sets])
 
 
 def refused(proc, out):
@@ -313,11 +309,9 @@ def test_the_generic_four_column_config_fits_the_encoder_and_trains(tmp_path):
 
     scans = write_scans(tmp_path / "scans", columns=4, count=2)
     out = tmp_path / "run"
-    cmd = [sys.executable, str(REPO / "tools" / "train.py"), "--cfg_file", str(REPO / "cfgs" / "folder" /
-           "bevmae_pretrain.yaml"), "--workers", "0", "--epochs", "1", "--batch_size", "1", "--output_dir", str(out),
-           "--no_progress", "--set", "DATA_CONFIG.DATA_PATH", str(scans)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600,
-                          env=dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1"))
+    proc = train_in_process(["--cfg_file", REPO / "cfgs" / "folder" / "bevmae_pretrain.yaml", "--workers", "0",
+                             "--epochs", "1", "--batch_size", "1", "--output_dir", out, "--no_progress", "--set",
+                             "DATA_CONFIG.DATA_PATH", scans])
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "mean loss" in proc.stdout and (out / "ckpt" / "checkpoint_epoch_1.pth").is_file()
 
