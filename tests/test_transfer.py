@@ -3,7 +3,6 @@ the nuScenes pre-training configs, and detector configs refused with a clear mes
 import hashlib
 import logging
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -28,7 +27,7 @@ from pcdet_bevmae.transfer import (
     input_channel_order, load_pretrained, plan_transfer, spconv_weight_keys,
 )
 
-from conftest import DetectorDataset  # noqa: E402
+from conftest import DetectorDataset, run_python, train_in_process  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TOOLS = REPO / "tools"
@@ -295,17 +294,15 @@ def _export(ckpts, tmp_path):
 
 
 def test_check_transfer_cli_exit_codes(ckpts, det_tree, tmp_path):
-    env = dict(os.environ, PYTHONWARNINGS="ignore")
-    base = [sys.executable, str(TOOLS / "check_transfer.py"), "--ckpt"]
-    ok = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["centerpoint"]), "--builder", "project"],
-                        capture_output=True, text=True, env=env, cwd=tmp_path)
-    assert ok.returncode == 0, ok.stdout + ok.stderr
+    def check(detector):
+        return run_python(TOOLS / "check_transfer.py", ["--ckpt", ckpts["res"], "--cfg_file", det_tree[detector],
+                                                        "--builder", "project"], cwd=tmp_path)
+    ok = check("centerpoint")
+    assert ok.returncode == 0, ok.output
     assert "backbone_3d: 142/142" in ok.stdout
-    bad = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["centerpoint_without_resnet"]),
-                                 "--builder", "project"], capture_output=True, text=True, env=env, cwd=tmp_path)
+    bad = check("centerpoint_without_resnet")
     assert bad.returncode == 1 and "RESULT: FAIL" in bad.stdout
-    unknown = subprocess.run(base + [str(ckpts["res"]), "--cfg_file", str(det_tree["pillar"]), "--builder", "project"],
-                             capture_output=True, text=True, env=env, cwd=tmp_path)
+    unknown = check("pillar")
     assert unknown.returncode == 2 and "PillarBackBone8x" in unknown.stderr and "OpenPCDet" in unknown.stderr
 
 
@@ -417,13 +414,12 @@ def test_export_errors(ckpts, tmp_path, kwargs, match):
 
 def test_export_cli(ckpts, tmp_path):
     out = tmp_path / "cli.pth"
-    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(ckpts["res"]), "--out",
-                           str(out), "--keep_features", "x,y,z", "--feature_list", ",".join(WAYMO_FEATURES)],
-                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    export = TOOLS / "export_pretrained.py"
+    proc = run_python(export, ["--ckpt", ckpts["res"], "--out", out, "--keep_features", "x,y,z", "--feature_list",
+                               ",".join(WAYMO_FEATURES)])
     assert proc.returncode == 0, proc.stderr
     assert "(16, 3, 3, 3, 5) -> (16, 3, 3, 3, 3)" in proc.stdout and out.is_file()
-    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), "--ckpt", str(ckpts["res"]), "--out",
-                           str(out), "--keep_features", "x,y,z,timestamp"], capture_output=True, text=True)
+    proc = run_python(export, ["--ckpt", ckpts["res"], "--out", out, "--keep_features", "x,y,z,timestamp"])
     # no feature list stored: the guess (Waymo's five) does not hold timestamp, and the error says it guessed
     assert proc.returncode == 2 and "not among" in proc.stderr and "a guess from the first layer" in proc.stderr
 
@@ -532,9 +528,7 @@ def test_nothing_registered_without_openpcdet():
 
 @pytest.mark.skipif(PCDET_IMPORTABLE, reason="OpenPCDet is importable here")
 def test_detector_config_without_openpcdet_says_how_to_install(det_tree, ckpts):
-    proc = subprocess.run([sys.executable, str(TOOLS / "train.py"), "--cfg_file", str(det_tree["centerpoint"]),
-                           "--pretrained_model", str(ckpts["res"])], capture_output=True, text=True,
-                          env=dict(os.environ, PYTHONWARNINGS="ignore"))
+    proc = train_in_process(["--cfg_file", det_tree["centerpoint"], "--pretrained_model", ckpts["res"]])
     assert proc.returncode == 1
     assert "is a detector config. Fine-tuning needs OpenPCDet" in proc.stderr
     assert "github.com/open-mmlab/OpenPCDet" in proc.stderr and "setup.py develop" in proc.stderr
@@ -620,8 +614,7 @@ def test_check_transfer_says_why_a_four_feature_checkpoint_misses_a_five_feature
                "x,y,z,intensity,elongation --zero_new_features")
     assert command in text
     # the command it names, run from the tool, gives a checkpoint every encoder weight of the detector takes
-    proc = subprocess.run([sys.executable, str(TOOLS / "export_pretrained.py"), *command.split()[2:]],
-                          capture_output=True, text=True, env=dict(os.environ, PYTHONWARNINGS="ignore"), cwd=tmp_path)
+    proc = run_python(TOOLS / "export_pretrained.py", command.split()[2:], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "pre-training features (from the checkpoint)" in proc.stdout
     code, text = run_check(tmp_path / "backbone_5ch.pth", det_tree["centerpoint"])
