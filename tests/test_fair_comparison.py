@@ -2,11 +2,18 @@
 longer schedule is decided on validation, and the test runs are the chosen arms, joined by one report."""
 import json
 import os
+import shutil
 import subprocess
 import sys
 
+import pytest
+
 from conftest import REPO
 from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401
+
+
+# The eighth round's mode: no longer schedule, a score curve.
+OWN_RATES = {"LONGER": "0", "STEPS": "2", "EVAL_EVERY": "1"}
 
 
 def _run_script(tiny_scenes, tmp_path, **settings):  # noqa: F811
@@ -50,8 +57,13 @@ def test_the_script_chooses_on_validation_and_scores_the_chosen_arms(tiny_scenes
     assert "[same rate] box_map" in report and "chosen" not in report
 
 
-def test_without_the_longer_schedule_each_init_runs_at_its_own_rate_only(tiny_scenes, tmp_path):  # noqa: F811
-    proc, out = _run_script(tiny_scenes, tmp_path, LONGER="0", STEPS="2", EVAL_EVERY="1")
+@pytest.fixture(scope="module")
+def own_rates_run(tiny_scenes, tmp_path_factory):  # noqa: F811
+    return _run_script(tiny_scenes, tmp_path_factory.mktemp("own_rates"), **OWN_RATES)
+
+
+def test_without_the_longer_schedule_each_init_runs_at_its_own_rate_only(own_rates_run):
+    proc, out = own_rates_run
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert not (out / "val_random_long.json").exists()
     val = json.loads((out / "val_random.json").read_text())["runs"]
@@ -69,9 +81,15 @@ def test_without_the_longer_schedule_each_init_runs_at_its_own_rate_only(tiny_sc
     assert "box_map" in (out / "test_report.txt").read_text()
 
 
-def test_an_init_below_the_floor_stops_the_script_before_any_test_frame(tiny_scenes, tmp_path):  # noqa: F811
-    proc, out = _run_script(tiny_scenes, tmp_path, LONGER="0", MIN_BOX_MAP="1.5")
+def test_an_init_below_the_floor_stops_the_script_before_any_test_frame(own_rates_run, tiny_scenes,  # noqa: F811
+                                                                         tmp_path):
+    """On the validation files of the run above, which the script keeps and does not run again."""
+    (tmp_path / "out").mkdir()
+    for name in ("val_pretrained.json", "val_random.json"):
+        shutil.copy(own_rates_run[1] / name, tmp_path / "out" / name)
+    proc, out = _run_script(tiny_scenes, tmp_path, MIN_BOX_MAP="1.5", **OWN_RATES)
     assert proc.returncode == 3, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert not list(out.glob("val_*.log"))
     assert "no test runs" in (out / "val_gate.txt").read_text()
     assert not list(out.glob("test_*"))
 
