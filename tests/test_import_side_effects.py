@@ -177,11 +177,12 @@ LEAVES = textwrap.dedent('''
     import pcdet_bevmae.config
     import pcdet_bevmae.defaults
     import pcdet_bevmae.geometry
+    import pcdet_bevmae.probe.report  # tools/probe.py --report
     import pcdet_bevmae.schema
 
     print(sorted(name for name in ("torch", "spconv", "pcdet") if sys.modules.get(name) is not None))
 ''')
 
 
-def test_the_settings_and_geometry_modules_import_without_torch():
+def test_the_settings_geometry_and_report_modules_import_without_torch():
     assert run(LEAVES) == "[]"

@@ -83,7 +83,8 @@ def test_batch_targets_follow_the_batch_order():
 
 
 def test_the_encoder_pass_refuses_masked_batches_and_a_training_module_of_a_frozen_encoder():
-    from pcdet_bevmae.probe.features import ProbeError, encoder_output
+    from pcdet_bevmae.probe.errors import ProbeError
+    from pcdet_bevmae.probe.features import encoder_output
 
     class AddOne(torch.nn.Module):
         def forward(self, batch):

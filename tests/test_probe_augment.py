@@ -14,7 +14,7 @@ from pcdet_bevmae.geometry import BevCells
 from pcdet_bevmae.probe import study
 from pcdet_bevmae.probe.augment import NUM_SYMMETRIES, GridSymmetries
 from pcdet_bevmae.probe.box_iou import rotated_iou
-from pcdet_bevmae.probe.features import ProbeError
+from pcdet_bevmae.probe.errors import ProbeError
 from pcdet_bevmae.probe.targets import build_targets
 
 R, V = 3.2, 0.2  # [-3.2, 3.2) in x and y, 0.2 m voxels: 32 x 32

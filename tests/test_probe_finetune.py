@@ -13,7 +13,7 @@ from conftest import REPO
 from easydict import EasyDict
 from test_probe import PROBE_RANGE, _demo_cfg, tiny_scenes  # noqa: F401  (fixture)
 
-from pcdet_bevmae.probe import finetune, stats, study, sweep_tables
+from pcdet_bevmae.probe import ablation_table, finetune, stats, study, sweep_tables
 
 DEMO_CFG = str(REPO / "cfgs" / "demo" / "bevmae_demo.yaml")
 
@@ -241,7 +241,7 @@ def test_demo_ablations_are_the_default_with_one_switch(name):
 
 def test_the_paper_comparisons_name_demo_ablations():
     names = {"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"}
-    rows = study.paper_comparisons()
+    rows = ablation_table.paper_comparisons()
     assert {a[1] for a in rows} | {a[2] for a in rows} == names | {"random"}
 
 
@@ -254,9 +254,9 @@ def test_the_ablation_table_reads_each_paper_row_in_the_papers_direction(favoure
     names = sorted({"full"} | set(DEMO_ABLATION_DIFF) | {"voxel_masking"})
     records = [{"variant": name, "seed": s, "probe_map": 0.5 + sign * 0.1 * ranks.get(name, 0) + 0.01 * s}
                for name in names + ["random"] for s in range(3)]
-    table, summary = study.ablation_table(records, names, [0, 1, 2])
+    table, summary = ablation_table.ablation_table(records, names, [0, 1, 2])
     paper = [c for c in summary["comparisons"] if "paper" in c]
-    assert [c["comparison"] for c in paper] == [row[0] for row in study.paper_comparisons()]
+    assert [c["comparison"] for c in paper] == [row[0] for row in ablation_table.paper_comparisons()]
     verdict = "agrees (interval excludes 0)" if favoured == "a" else "opposite (interval excludes 0)"
     for c in paper:
         assert c["agrees"] == (favoured == "a") and c["interval_excludes_zero"]
@@ -272,7 +272,7 @@ def test_every_data_file_of_the_probe_is_package_data():
     package_data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
     probe_dir = REPO / "pcdet_bevmae" / "probe"
     data = sorted(p.name for p in probe_dir.iterdir() if p.is_file() and p.suffix not in (".py", ".pyc"))
-    assert study.PAPER_TABLE.parent == probe_dir and study.PAPER_TABLE.name in data
+    assert ablation_table.PAPER_TABLE.parent == probe_dir and ablation_table.PAPER_TABLE.name in data
     assert sorted(package_data["pcdet_bevmae.probe"]) == data
 
 

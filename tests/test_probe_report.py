@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pcdet_bevmae.probe.cli import main
-from pcdet_bevmae.probe.features import ProbeError
+from pcdet_bevmae.probe.errors import ProbeError
 from pcdet_bevmae.probe.report import report_runs
 
 CLASSES = ("Vehicle", "Pedestrian")

@@ -17,12 +17,15 @@ try:
 except ImportError:  # run from a checkout without `pip install -e .`
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pcdet_bevmae.probe.cli import main
 from pcdet_bevmae.version import version_requested, version_text
 
 if __name__ == "__main__":
     if version_requested(sys.argv[1:]):  # the probe's own parser has no --version
         print(version_text())
         sys.exit(0)
+    if "--report" in sys.argv[1:]:
+        from pcdet_bevmae.probe.report import main   # joins JSON files: starts without torch
+    else:
+        from pcdet_bevmae.probe.cli import main
     warnings.filterwarnings("ignore", category=UserWarning, module="spconv")
-    main()
+    main(sys.argv[1:])

@@ -15,9 +15,12 @@ and their mean, `probe_map`. Pre-trained and random encoders go through the same
 - `run`: the frozen-encoder protocol and its table
 - `cli`: `tools/probe.py`'s command line
 - `stats`: means over seeds, their t-intervals and paired differences
+- `errors`: `ProbeError`, what the probe raises when it cannot run as asked
 - `finetune`: the fine-tuning probe (`--finetune`): the encoder trains with the head
-- `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture; the
-  paper's numbers it compares with are the data table `paper_ablations.csv`
-- `report`: `--report`, one table from the JSON files of runs split over processes or run later
+- `study`: the label-efficiency sweep and the pre-training ablations built on it, their tables and picture
+- `ablation_table`: the ablations' table against random init and the paper's comparisons, whose numbers are the
+  data table `paper_ablations.csv`
+- `report`: `--report`, one table from the JSON files of runs split over processes or run later (no torch), and
+  the run files' writer
 - `diagnose`: `--diagnose`, BatchNorm statistics and feature scale per class of a checkpoint's encoder
 """

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import torch
 
-from .features import ProbeError
+from .errors import ProbeError
 from .targets import build_targets
 
 NUM_SYMMETRIES = 8

@@ -13,7 +13,8 @@ from pathlib import Path
 from ..config import project_root
 from ..version import __version__
 from ..checkpoints.files import CheckpointError
-from .features import ProbeError
+from . import report
+from .errors import ProbeError
 from .run import ProbeSetup, format_table, log, paired_difference, run_encoder, summarize
 from .stats import nan_mean
 
@@ -151,7 +152,7 @@ def pick_device(name):
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     if "--report" in argv:
-        return report_main(argv)
+        return report.main(argv)
     args = build_parser().parse_args(argv)
     if args.seeds < 1 or args.epochs < 1:
         raise SystemExit("--seeds and --epochs must be positive")
@@ -213,21 +214,6 @@ def frozen_main(args, cfg, seeds):
         log(f"probe_map_difference={nan_mean(final['difference']['probe_map']):+.4f}")
     log(f"probe_map={nan_mean(rows[0][1]['probe_map']):.4f}")
     return {label: results for label, results in runs}
-
-
-def report_main(argv):
-    from .report import report_runs
-
-    parser = argparse.ArgumentParser(description="one table from fine-tuning runs split over processes")
-    parser.add_argument("--report", nargs="+", required=True, metavar="JSON")
-    parser.add_argument("--json", default=None, help="also write the merged runs here")
-    args = parser.parse_args(argv)
-    try:
-        table, merged = report_runs(args.report, args.json)
-    except (ProbeError, FileNotFoundError, KeyError, ValueError) as err:
-        raise SystemExit(f"probe: --report: {err}")
-    log(table)
-    return merged
 
 
 def diagnose_main(args, cfg):

@@ -16,7 +16,8 @@ import torch
 
 from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
-from .features import ProbeError, encoder_output, probe_data_config, waymo_split
+from .errors import ProbeError
+from .features import encoder_output, probe_data_config, waymo_split
 from .finetune import Samples, batchnorms, build_trainable_encoder, encoder_pass
 
 

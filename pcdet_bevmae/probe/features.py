@@ -34,12 +34,9 @@ from ..processor.sample_rng import seed_global_rngs
 from ..schema import resolve
 from ..transfer.encoder import BEV_ENCODER_PREFIXES, PretrainedLoadError
 from ..transfer.load import load_pretrained
+from .errors import ProbeError
 
 MASKING_STEP_NAMES = tuple(MASKING_STEPS.values())
-
-
-class ProbeError(ValueError):
-    """The probe cannot run as asked; the message says what to change."""
 
 
 # ----------------------------------------------------------------------------- data

@@ -28,7 +28,8 @@ from ..datasets.dataset import collate_batch
 from ..engine.trainer import load_data_to_device
 from ..processor.sample_rng import seed_global_rngs
 from .augment import GridSymmetries
-from .features import FrameSet, ProbeError, build_probe_model, encoder_modules, encoder_output, load_probe_encoder
+from .errors import ProbeError
+from .features import FrameSet, build_probe_model, encoder_modules, encoder_output, load_probe_encoder
 from .head import ProbeHead, batch_targets, probe_loss
 from .metrics import THRESHOLDS, evaluate
 from .run import predict

@@ -1,10 +1,11 @@
 """`tools/probe.py --report`: one table from the JSON files of fine-tuning runs split over processes (seeds or
-points) or run later (variants), as if they were one run."""
+points) or run later (variants), as if they were one run. JSON and numpy only: a report starts without torch."""
+import argparse
 import json
 from pathlib import Path
 
-from .features import ProbeError
-from .study import ablation_table, write_json
+from .ablation_table import ablation_table
+from .errors import ProbeError
 from .sweep_tables import sweep_report
 
 # Provenance entries that every joined file must share (files written before they existed have none).
@@ -81,3 +82,25 @@ def check_provenance(paths, payloads):
             listed = "; ".join(f"{v}: {', '.join(p)}" for v, p in values.items())
             raise ProbeError(f"--report: the files differ in {key} ({listed}): runs of other data or another "
                              "checkpoint are not joined")
+
+
+def main(argv):
+    parser = argparse.ArgumentParser(description="one table from fine-tuning runs split over processes")
+    parser.add_argument("--report", nargs="+", required=True, metavar="JSON")
+    parser.add_argument("--json", default=None, help="also write the merged runs here")
+    args = parser.parse_args(argv)
+    try:
+        table, merged = report_runs(args.report, args.json)
+    except (ProbeError, FileNotFoundError, KeyError, ValueError) as err:
+        raise SystemExit(f"probe: --report: {err}")
+    print(table, flush=True)
+    return merged
+
+
+def write_json(path, payload):
+    """The JSON file written whole or not at all (a temp file, then a rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    tmp.replace(path)

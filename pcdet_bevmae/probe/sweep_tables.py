@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .features import ProbeError
+from .errors import ProbeError
 from .stats import mean_interval, nan_mean, paired_interval
 
 
