@@ -28,11 +28,11 @@ from test_models import ListDataset, batch_of, build_model, random_scans
 
 spconv_cpu.apply()  # the encoder's first layer also runs alone, outside the encoder's forward
 
-# spconv's fp16 kernels run ~100x slower than fp32 on the CPU, their time growing with the sites: scans of 10
-# occupied cells of 20 points.
-SCANS = {"k": 10, "per_cell": 20}
+# spconv's fp16 kernels run ~10-100x slower than fp32 on the CPU (numpy's fp16 matmul), their time growing with the
+# sites: scans of 5 occupied cells of 10 points (~100 voxels a batch of two).
+SCANS = {"k": 5, "per_cell": 10}
 # |autocast loss - fp32 loss| / fp32 loss on one batch, same weights. Measured on these scans (5 variants, seeds 3
-# and 4): at most 6.3e-4 for fp16 and 1.2e-3 for bf16; the bound is 1 %.
+# and 4): at most 8.5e-4 for fp16 and 6.7e-4 for bf16; the bound is 1 %.
 LOSS_RTOL = 0.01
 STEPS = 10         # at most; a variant stops after two optimizer steps
 VARIANTS = {
