@@ -199,7 +199,7 @@ def test_train_py_use_amp_on_cpu(amp_dtype, expect, tmp_path, demo_scans):
     from test_faults import folder_args, train
 
     out = tmp_path / "run"
-    scans = demo_scans(4, num_beams=4, azimuth_steps=128)   # small scans: fp16 is slow on the CPU (see SCANS)
+    scans = demo_scans(4, num_beams=2, azimuth_steps=64)   # small scans: fp16 is slow on the CPU (see SCANS)
     log = train(folder_args(out, scans, "--use_amp", sets=["OPTIMIZATION.AMP_DTYPE", amp_dtype]))
     if expect is None:
         assert log.count("--use_amp: training in fp32: this CPU") == 1 and "AMP on cpu" not in log

@@ -70,15 +70,16 @@ def test_resume_after_kill_equals_an_uninterrupted_run(workers, tmp_path, waymo_
     assert epoch1 != epoch2  # epoch 2 draws its own masks
 
 
-def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):
+def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, demo_scans):
     """fp16 AMP on the CPU (CUDA's path: autocast + GradScaler). The epoch-1 checkpoint holds the scaler's
     state; set to a scale and growth count the run cannot reach by itself, the resumed epoch continues from
     them: after its steps without overflow the count has grown by their number and the scale is unchanged.
-    spconv's fp16 kernels are ~100x slower than fp32 on the CPU: every fourth frame, one step an epoch."""
+    spconv's fp16 kernels are ~10-100x slower than fp32 on the CPU: 2 small scans, one step an epoch."""
     out = tmp_path / "run"
+    scans = demo_scans(2, num_beams=2, azimuth_steps=64)
     amp = ("--use_amp", "--batch_size", str(BATCH))
-    sets = ["OPTIMIZATION.AMP_DTYPE", "float16", "DATA_CONFIG.SAMPLED_INTERVAL.train", "4"]
-    train(train_args(out, waymo_root, *amp, epochs=1, extra_set=sets))
+    sets = ["OPTIMIZATION.AMP_DTYPE", "float16", "DATA_CONFIG.DATASET", "FolderDataset"]
+    train(train_args(out, scans, *amp, epochs=1, extra_set=sets))
     path = out / "ckpt" / "checkpoint_epoch_1.pth"
     state = load(path)
     steps = state["it"]
@@ -86,7 +87,7 @@ def test_the_grad_scaler_state_is_saved_and_restored(tmp_path, waymo_root):
     assert state["scaler_state"]["scale"] <= 2.0 ** 16
     state["scaler_state"].update(scale=4.0, _growth_tracker=100)
     torch.save(state, path)
-    log = train(train_args(out, waymo_root, *amp, epochs=2, extra_set=sets))
+    log = train(train_args(out, scans, *amp, epochs=2, extra_set=sets))
     assert "resumed from" in log
     scaler = load(out / "ckpt" / "checkpoint_epoch_2.pth")["scaler_state"]
     assert scaler["scale"] == 4.0 and scaler["_growth_tracker"] == 100 + steps
