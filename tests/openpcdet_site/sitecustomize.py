@@ -14,7 +14,8 @@ import openpcdet_env  # noqa: E402
 
 openpcdet_env.activate_from_env()
 
-_rest = [p for p in sys.path if os.path.abspath(p or ".") != _here]
+# only further along: a folder before this one may hold the sitecustomize that ran this one
+_rest = sys.path[[os.path.abspath(p or ".") for p in sys.path].index(_here) + 1:]
 _spec = importlib.machinery.PathFinder.find_spec("sitecustomize", _rest)
 if _spec is not None and _spec.loader is not None:
     _module = importlib.util.module_from_spec(_spec)
