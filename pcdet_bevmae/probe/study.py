@@ -10,7 +10,6 @@ protocol; each variant against random init, and the paper's comparisons (paper_a
 differences with their intervals, beside the sign the paper's tables give.
 """
 import copy
-import json
 import time
 from pathlib import Path
 
@@ -24,6 +23,7 @@ from .finetune import Samples, build_trainable_encoder, finetune_once
 from .report import write_json
 from .run import ProbeSetup, log
 from .sweep_tables import plot_sweep, sweep_report
+
 
 def parse_frames(text):
     """'2,4,8' -> [2, 4, 8]; None -> [None] (all train frames)."""
