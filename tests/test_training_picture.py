@@ -110,10 +110,10 @@ def test_pictures_at_every_interval_and_the_same_weights_as_without(tmp_path, sc
         assert (image.width, image.height) == (800, 1120)      # the BEV, the side view below it
         pixels = imread(io.BytesIO(image.encoded_image_string))[..., :3]
         assert pixels.shape == (1120, 800, 3)
-        bytes_ = np.round(pixels * 255).astype(int)
+        levels = np.round(pixels * 255).astype(int)
         for name in ("masked", "visible", "true_points", "pred_points"):
             rgb = [int(round(255 * v)) for v in to_rgb(COLOURS[name])]
-            assert (bytes_ == rgb).all(axis=-1).any(), name
+            assert (levels == rgb).all(axis=-1).any(), name
 
     off, _, _, _ = train(tmp_path / "off", scans_dir, interval=0)
     assert image_events(tmp_path / "off" / "tb") == []
