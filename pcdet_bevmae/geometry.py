@@ -51,26 +51,51 @@ def grid_of(data_cfg):
 
 
 @numba.njit(cache=True, nogil=True)
+def _voxel_of(xyz, i, pcr, vsize, grid):
+    """The voxel rule: point i's (ix, iy, iz), floor((p - min) / v) per axis in float32, and whether it is in
+    the grid."""
+    ix = np.int64(np.floor((xyz[i, 0] - pcr[0]) / vsize[0]))
+    iy = np.int64(np.floor((xyz[i, 1] - pcr[1]) / vsize[1]))
+    iz = np.int64(np.floor((xyz[i, 2] - pcr[2]) / vsize[2]))
+    return ix, iy, iz, (0 <= ix) & (ix < grid[0]) & (0 <= iy) & (iy < grid[1]) & (0 <= iz) & (iz < grid[2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _flat_cell(voxel_y, voxel_x, stride, width):
+    """The cell rule: flat index cell_y * W + cell_x of voxels (y, x); arrays or scalars."""
+    return (voxel_y // stride) * width + voxel_x // stride
+
+
+@numba.njit(cache=True, nogil=True)
 def _voxel_indices(xyz, pcr, vsize, grid):
-    """One pass over float32 points: floor((p - min) / v) per axis in float32, and whether it is in the grid."""
     idx = np.empty((xyz.shape[0], 3), dtype=np.int64)
     inside = np.empty(xyz.shape[0], dtype=np.bool_)
     for i in range(xyz.shape[0]):
-        ok = True
-        for axis in range(3):
-            idx[i, axis] = np.int64(np.floor((xyz[i, axis] - pcr[axis]) / vsize[axis]))
-            ok = ok and 0 <= idx[i, axis] < grid[axis]
-        inside[i] = ok
+        idx[i, 0], idx[i, 1], idx[i, 2], inside[i] = _voxel_of(xyz, i, pcr, vsize, grid)
     return idx, inside
+
+
+@numba.njit(cache=True, nogil=True)
+def _point_cells(xyz, pcr, vsize, grid, stride, width):
+    cells = np.empty(xyz.shape[0], dtype=np.int64)
+    for i in range(xyz.shape[0]):
+        ix, iy, _, ok = _voxel_of(xyz, i, pcr, vsize, grid)
+        cells[i] = _flat_cell(iy, ix, stride, width) if ok else -1
+    return cells
+
+
+def _float32_voxel_args(points, voxel_size, point_cloud_range):
+    """(xyz, range minimum, voxel size, grid size): the voxel rule's inputs, in float32 as the voxelization's."""
+    pcr = np.asarray(point_cloud_range, dtype=np.float32)
+    vsize = np.asarray(voxel_size, dtype=np.float32)
+    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
+    return xyz, pcr[:3].copy(), vsize, voxel_grid_size(pcr, vsize)
 
 
 def point_voxel_indices(points, voxel_size, point_cloud_range):
     """(ix, iy, iz) int64 [P, 3] of each point's voxel, whether it is inside the grid, and the grid size."""
-    pcr = np.asarray(point_cloud_range, dtype=np.float32)
-    vsize = np.asarray(voxel_size, dtype=np.float32)
-    xyz = np.ascontiguousarray(points[:, :3], dtype=np.float32)
-    grid = voxel_grid_size(pcr, vsize)
-    idx, inside = _voxel_indices(xyz, pcr[:3].copy(), vsize, grid)
+    xyz, low, vsize, grid = _float32_voxel_args(points, voxel_size, point_cloud_range)
+    idx, inside = _voxel_indices(xyz, low, vsize, grid)
     return idx, inside, grid
 
 
@@ -160,7 +185,7 @@ class BevCells:
     def flat_cell_of_voxels(self, voxel_y, voxel_x):
         """int64 flat index cell_y * W + cell_x of the cells holding voxels (y, x); the BEV-grid lookup key."""
         voxel_y, voxel_x = np.asarray(voxel_y, dtype=np.int64), np.asarray(voxel_x, dtype=np.int64)
-        return (voxel_y // self.stride) * self.width + voxel_x // self.stride
+        return _flat_cell(voxel_y, voxel_x, self.stride, self.width)
 
     def cell_yx(self, flat_cells):
         """(cell_y, cell_x) of flat cell indices (the inverse of `flat_cell_of_voxels`'s key)."""
@@ -168,8 +193,8 @@ class BevCells:
 
     def point_cells(self, points):
         """int64 [P] flat cell of each point's voxel (-1 for a point outside the voxel grid)."""
-        idx, inside, _ = point_voxel_indices(points, self.voxel_size, self.point_cloud_range)
-        return np.where(inside, self.flat_cell_of_voxels(idx[:, 1], idx[:, 0]), -1)
+        xyz, low, vsize, grid = _float32_voxel_args(points, self.voxel_size, self.point_cloud_range)
+        return _point_cells(xyz, low, vsize, grid, self.stride, self.width)   # one compiled pass
 
     def centres(self, cell_y, cell_x, dtype=np.float32):
         """[M, 3] centres (x, y, centre_height) of the cells (cell_y[i], cell_x[i])."""
